@@ -1,0 +1,97 @@
+"""Loading a part's CAD model (STL, ASCII or binary; OBJ and PLY through trimesh).
+
+Units are millimetres. A file that is empty, not a mesh, or has non-finite vertices
+is refused; a mesh that is not watertight, or whose size is implausible for
+millimetres, loads with a warning. `scale` converts other units (1000 for metres).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from scanner.parts import Part, Symmetry
+
+log = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
+# A part a robot picks out of a bin measures between these, in mm.
+PLAUSIBLE_SIZE_MM = (2.0, 1000.0)
+
+
+class MeshError(ValueError):
+    """A model file that is not a usable mesh; the message names the file."""
+
+
+def load_mesh(path: str | Path, scale: float = 1.0) -> trimesh.Trimesh:
+    """Read a triangle mesh in mm.
+
+    Parameters
+    ----------
+    path : str or Path
+    scale : float
+        Factor to millimetres (1000 for a model in metres, 25.4 for inches).
+
+    Returns
+    -------
+    trimesh.Trimesh
+
+    Raises
+    ------
+    MeshError
+        For a missing or empty file, one that holds no triangles, or non-finite vertices.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"{path}: model file not found")
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: model file is empty")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(f"{path}: unknown mesh format {path.suffix!r}; expected one of {', '.join(MESH_SUFFIXES)}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise MeshError(f"{path}: scale must be a positive number, got {scale}")
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds on garbage input
+        raise MeshError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshError(f"{path}: the file holds no triangles")
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    if not np.isfinite(vertices).all():
+        raise MeshError(f"{path}: the mesh has non-finite vertex coordinates")
+    mesh = trimesh.Trimesh(vertices * scale, np.asarray(loaded.faces), process=True)
+    check_mesh(mesh, str(path))
+    return mesh
+
+
+def check_mesh(mesh: trimesh.Trimesh, source: str = "mesh") -> list[str]:
+    """Warn (and return the warnings) about a mesh that is not watertight or not plausibly in mm."""
+    warnings = []
+    if not mesh.is_watertight:
+        warnings.append(f"{source}: the mesh is not watertight; templates and physics may show holes")
+    size = float(np.linalg.norm(mesh.extents))
+    low, high = PLAUSIBLE_SIZE_MM
+    if not low <= size <= high:
+        hint = "metres? try --scale 1000" if size < low else "micrometres? try --scale 0.001"
+        warnings.append(f"{source}: the mesh measures {size:.4g} mm across, implausible for a part in mm ({hint})")
+    for warning in warnings:
+        log.warning(warning)
+    return warnings
+
+
+def mesh_sha256(mesh: trimesh.Trimesh) -> str:
+    """SHA-256 of the mesh's vertices (float64) and faces (int64): the same for the same geometry in any format."""
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    return digest.hexdigest()
+
+
+def load_part(path: str | Path, scale: float = 1.0, symmetry: Symmetry | None = None) -> Part:
+    """A `Part` from a mesh file, with convex pieces for the physics engine."""
+    mesh = load_mesh(path, scale)
+    return Part.from_mesh(mesh, name=Path(path).stem, symmetry=symmetry)

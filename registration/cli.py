@@ -1,0 +1,184 @@
+"""The `binpick` command: a thin layer over the public API of the three stages.
+
+Every subcommand has ``--help``; bad input ends the command with a one-line message
+on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from scanner.calibration import Calibration, CalibrationError
+from scanner.scan import ScanError
+
+EXIT_BAD_INPUT = 2
+EXIT_FAILURES = 1
+
+
+class UserError(Exception):
+    """Bad input that the command reports in one line."""
+
+
+# Errors that mean bad input, not a bug: shown as one line, exit status 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ScanError, CalibrationError, FileNotFoundError,
+                                                 IsADirectoryError, PermissionError, ValueError)
+
+
+class BinpickGroup(click.Group):
+    """A click group that turns bad-input exceptions into one-line messages."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except USER_ERRORS as exc:
+            click.echo(f"binpick: error: {_one_line(exc)}", err=True)
+            ctx.exit(EXIT_BAD_INPUT)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
+def load_calibration(path: str | None) -> Calibration | None:
+    return Calibration.load(path) if path else None
+
+
+@click.group(cls=BinpickGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", is_flag=True, help="Log what the stages do.")
+def main(verbose: bool) -> None:
+    """binpick: find the pose of the best part to pick in a laser range image of a bin."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+# --------------------------------------------------------------------------- scanner
+@main.command()
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder for NAME.png, NAME.json (calibration) and NAME.gt.json (ground truth).")
+@click.option("--count", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Independent piles to simulate (thesis Test 2); ignored with --sequence.")
+@click.option("--parts", default=15, show_default=True, type=click.IntRange(min=0), help="Parts per pile.")
+@click.option("--standing", default=0, show_default=True, type=click.IntRange(min=0),
+              help="Of those, parts first stood upright on the floor.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the first pile.")
+@click.option("--sequence", is_flag=True,
+              help="Thesis Test 1: one pile, emptied part by part (remove the topmost, settle, rescan).")
+@click.option("--bin-walls", is_flag=True, help="Show the bin's walls in the scan (a rim higher than the parts).")
+@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=float,
+              help="Triangulation angle of the camera in degrees.")
+@click.option("--camera-side", type=click.Choice(["+y", "-y"]), default="+y", show_default=True,
+              help="Side of the laser sheet the camera sits on.")
+@click.option("--noise", "noise_mm", default=0.05, show_default=True, type=click.FloatRange(min=0),
+              help="Range noise sigma in mm.")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="Calibration JSON of the virtual scanner (default: the thesis's).")
+@click.option("--model", type=click.Path(dir_okay=False),
+              help="STL (or OBJ/PLY) of the part, in mm (default: the bundled M8x16 bolt).")
+def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_deg, camera_side, noise_mm,
+             calibration_path, model):
+    """Simulate settled piles, scan them with the virtual IVC-3D and write scans with ground truth."""
+    from tqdm import tqdm
+
+    from scanner.ivc3d import IVC3DConfig
+    from scanner.scene import SceneConfig, simulate_piles, simulate_sequence
+
+    part = _load_part(model)
+    calibration = load_calibration(calibration_path) or Calibration()
+    sensor = IVC3DConfig(triangulation_angle_deg=angle_deg, camera_side=1 if camera_side == "+y" else -1,
+                         noise_sigma_mm=noise_mm)
+    config = SceneConfig(parts=parts, standing=standing, bin_walls=bin_walls, calibration=calibration,
+                         sensor=sensor)
+    if sequence:
+        scenes, total = simulate_sequence(seed, config, part), parts
+    else:
+        scenes, total = simulate_piles(count, seed, config, part), count
+    for scene in tqdm(scenes, total=total, desc="simulate", unit="scan"):
+        scene.write(out_dir)
+    click.echo(f"wrote {total} scan(s) to {out_dir}")
+
+
+@main.command()
+@click.argument("scan_path", metavar="SCAN", type=click.Path(dir_okay=False))
+@click.option("-o", "--out", type=click.Path(dir_okay=False), help="PNG to write (default: SCAN.view.png).")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="Calibration JSON (default: the one beside SCAN).")
+@click.option("--gt", "gt_path", type=click.Path(dir_okay=False),
+              help="Ground truth JSON to outline (default: SCAN.gt.json where it exists).")
+@click.option("--no-gt", is_flag=True, help="Do not outline the ground truth even where it exists.")
+@click.option("--model", type=click.Path(dir_okay=False),
+              help="Mesh of the part, for the outlines of a part other than a generated bolt.")
+def show(scan_path, out, calibration_path, gt_path, no_gt, model):
+    """Write a false-colour picture of a scan, with missing data and ground-truth outlines."""
+    from scanner.io import read_scan
+    from scanner.scene import GROUND_TRUTH_SUFFIX, load_ground_truth
+    from scanner.show import save_height_picture
+
+    scan = read_scan(scan_path, calibration_path)
+    out = Path(out) if out else Path(scan_path).with_suffix(".view.png")
+    gt = Path(gt_path) if gt_path else Path(scan_path).with_suffix("").with_suffix(GROUND_TRUTH_SUFFIX)
+    outlines = []
+    if not no_gt and (gt_path or gt.exists()):
+        truth = load_ground_truth(gt)
+        outlines = _truth_outlines(truth, scan.calibration, model)
+    save_height_picture(scan.heights, scan.calibration, out, outlines, title=str(scan_path))
+    click.echo(f"wrote {out}")
+
+
+@main.command()
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="demo-output", show_default=True,
+              help="Folder for the demo's scan, ground truth and pictures.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the simulated pile.")
+def demo(out_dir, seed):
+    """Run the main job on embedded defaults: a simulated 15-bolt pile with the bundled bolt."""
+    from scanner.scene import SceneConfig, simulate_piles
+    from scanner.show import save_height_picture
+
+    out = Path(out_dir)
+    scene = next(simulate_piles(1, seed, SceneConfig(), prefix="demo"))
+    png = scene.write(out)
+    picture = save_height_picture(scene.scan.heights, scene.scan.calibration, out / "demo.view.png",
+                                  _truth_outlines(scene.truth, scene.scan.calibration, None),
+                                  title=f"simulated pile of {len(scene.poses)} M8x16 bolts, seed {seed}")
+    click.echo(f"scan {png}, ground truth {png.with_suffix('').with_suffix('.gt.json')}, picture {picture}")
+
+
+def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):
+    import numpy as np
+
+    from scanner.parts import part_from_name
+    from scanner.scene import instance_labels
+    from scanner.show import Outline
+
+    part = _load_part(model) if model else part_from_name(truth["part"])
+    poses = np.array([r["pose"] for r in truth["instances"]])
+    labels = instance_labels(part, poses, calibration)
+    outlines = []
+    for record in truth["instances"]:
+        k = record["id"]
+        if record["id"] == truth["topmost"]:
+            color, label = "red", "topmost"
+        elif record["pickable"]:
+            color, label = "white", "nothing on it"
+        else:
+            color, label = "gray", "covered"
+        outlines.append(Outline(labels == k, color, label, text=str(k)))
+    return outlines
+
+
+def _load_part(model: str | None):
+    from scanner.parts import bundled_bolt
+
+    if model is None:
+        return bundled_bolt()
+    from database.mesh import load_part
+
+    return load_part(model)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""Spike ("illumination") removal, after the thesis §3.1 and §3.4.
+
+Specular reflections make the IVC-3D report small groups of pixels far above the
+real surface (thesis Fig. 20). The thesis finds the true top of the heap by lowering
+a virtual plane from the highest value until more than N pixels (100 in the thesis)
+lie above it: what stays above the final plane is a spike, and the plane's height is
+the true top.
+
+A real surface also pokes a few pixels through the final plane (the top of the
+topmost part); those are told apart from spikes by continuity: a spike is a patch of
+at most N pixels, wholly above the plane, cut off from its surroundings by a height
+jump. The top of a part continues below the plane, so it stays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse.csgraph import connected_components
+
+
+
+@dataclass(frozen=True)
+class SpikeConfig:
+    """Settings of the spike and small-blob removal.
+
+    Attributes
+    ----------
+    max_spike_px : int
+        The thesis's N: spikes never cover more pixels than this (thesis: 100).
+    step_mm : float or None
+        How far the virtual plane is lowered per iteration; None means one raw
+        height unit (the calibration's z_scale_mm), as the thesis's "decreased by one".
+    min_jump_mm : float
+        How far above its surroundings a group of pixels must stand to be a spike
+        rather than the top of a real surface.
+    min_blob_px : int
+        Surface patches with fewer pixels than this, cut off from the rest by
+        missing data or height jumps, are removed as noise.
+    """
+
+    max_spike_px: int = 100
+    step_mm: float | None = None
+    min_jump_mm: float = 3.0
+    min_blob_px: int = 20
+
+
+@dataclass(frozen=True)
+class SpikeResult:
+    """What `remove_spikes` found.
+
+    Attributes
+    ----------
+    heights : ndarray
+        The heights with spikes (and small blobs) set to NaN.
+    spikes : ndarray of bool
+        Pixels removed as spikes.
+    blobs : ndarray of bool
+        Pixels removed as small isolated blobs.
+    top_mm : float
+        Height of the final virtual plane: the true top of the scene.
+    """
+
+    heights: np.ndarray
+    spikes: np.ndarray
+    blobs: np.ndarray
+    top_mm: float
+
+
+def lower_virtual_plane(heights: np.ndarray, max_spike_px: int = 100, step_mm: float = 0.01) -> float:
+    """Height of the virtual plane lowered from the top until more than `max_spike_px` pixels lie above it.
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Heights in mm, NaN for missing.
+    max_spike_px : int
+        The thesis's N.
+    step_mm : float
+        The plane is lowered by this much per iteration.
+
+    Returns
+    -------
+    float
+        The plane's final height; the lowest valid height if fewer than N+1 pixels are valid.
+    """
+    values = np.sort(heights[np.isfinite(heights)])[::-1]
+    if values.size == 0:
+        raise ValueError("no valid pixels: the virtual plane has nothing to rest on")
+    if values.size <= max_spike_px:
+        return float(values[-1])
+    # The count above the plane first exceeds N when the plane passes below the
+    # (N+1)-th highest value; walk there in whole steps from the maximum.
+    top, support = values[0], values[max_spike_px]
+    steps = np.floor((top - support) / step_mm) + 1
+    return float(top - steps * step_mm)
+
+
+def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_spike_px: int = 100) -> np.ndarray:
+    """Spike pixels: surface patches that lie wholly above the virtual plane, are no larger
+    than `max_spike_px` and stand apart from everything around them by a jump of more than
+    `min_jump_mm` (see `continuous_components`).
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
+    labels, n = continuous_components(heights, min_jump_mm)
+    index = np.arange(1, n + 1)
+    lowest = np.asarray(ndimage.minimum(heights, labels, index)).reshape(-1)
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+    is_spike = np.concatenate([[False], (lowest > plane_mm) & (sizes <= max_spike_px)])
+    return is_spike[labels]
+
+
+def continuous_components(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarray, int]:
+    """Label surface patches: valid pixels joined where 8-neighbours differ by at most `max_jump_mm`.
+
+    Returns
+    -------
+    labels : (H, W) ndarray of int
+        0 for missing pixels, 1..n for the patches.
+    n : int
+    """
+    valid = np.isfinite(heights)
+    ids = np.full(heights.shape, -1, dtype=np.int64)
+    ids[valid] = np.arange(valid.sum())
+    rows, cols = heights.shape
+    edges_a, edges_b = [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = (slice(0, rows - dr), slice(max(0, -dc), cols - max(0, dc)))
+        b = (slice(dr, rows), slice(max(0, dc), cols - max(0, -dc)))
+        joined = valid[a] & valid[b] & (np.abs(heights[a] - heights[b]) <= max_jump_mm)
+        edges_a.append(ids[a][joined])
+        edges_b.append(ids[b][joined])
+    n_valid = int(valid.sum())
+    graph = sparse.coo_matrix(
+        (np.ones(sum(e.size for e in edges_a)), (np.concatenate(edges_a), np.concatenate(edges_b))),
+        shape=(n_valid, n_valid))
+    n, component = connected_components(graph, directed=False)
+    labels = np.zeros(heights.shape, dtype=np.int64)
+    labels[valid] = component + 1
+    return labels, int(n)
+
+
+def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float) -> np.ndarray:
+    """Pixels of surface patches smaller than `min_blob_px` (see `continuous_components`)."""
+    labels, n = continuous_components(heights, max_jump_mm)
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    small = sizes < min_blob_px
+    small[0] = False
+    return small[labels]
+
+
+def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeConfig | None = None) -> SpikeResult:
+    """The thesis's spike removal, followed by removal of small isolated blobs.
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Heights in mm, NaN for missing.
+    z_scale_mm : float
+        Height of one raw unit: the plane's default step.
+    config : SpikeConfig, optional
+
+    Returns
+    -------
+    SpikeResult
+    """
+    config = config or SpikeConfig()
+    step = config.step_mm or z_scale_mm
+    plane = lower_virtual_plane(heights, config.max_spike_px, step)
+    spikes = find_spikes(heights, plane, config.min_jump_mm, config.max_spike_px)
+    cleaned = np.where(spikes, np.nan, heights)
+    if spikes.any():  # the top may have rested on a spike's flank: lower the plane again without them
+        plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
+    blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm)
+    cleaned[blobs] = np.nan
+    return SpikeResult(cleaned, spikes, blobs, plane)
