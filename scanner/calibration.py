@@ -11,8 +11,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 # Relative disagreement tolerated between pulses_per_profile and
 # pulses_per_mm * profile_distance_mm (the scanner software rounds to 3 decimals).
@@ -20,7 +23,14 @@ PULSES_PER_PROFILE_RTOL = 1e-3
 
 
 def _is_number(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    """A real number (numpy scalars included) that fits a float; not a bool."""
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
 
 
 class CalibrationError(ValueError):
@@ -106,6 +116,7 @@ class Calibration:
                 continue
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
                 raise CalibrationError(f"{source}: {key} must be a positive number, got {value!r}")
+            object.__setattr__(self, key, float(value))
         for key in ("number_of_profiles", "width_px"):
             value = getattr(self, key)
             if not (_is_number(value) and math.isfinite(value) and float(value).is_integer() and value > 0):
@@ -113,6 +124,7 @@ class Calibration:
             object.__setattr__(self, key, int(value))
         if not _is_number(self.z_offset_mm) or not math.isfinite(self.z_offset_mm):
             raise CalibrationError(f"{source}: z_offset_mm must be a finite number, got {self.z_offset_mm!r}")
+        object.__setattr__(self, "z_offset_mm", float(self.z_offset_mm))
         product = self._derived_pulses_per_profile()
         if not math.isclose(self.pulses_per_profile, product, rel_tol=PULSES_PER_PROFILE_RTOL):
             raise CalibrationError(
@@ -167,6 +179,8 @@ class Calibration:
             data = json.loads(path.read_text())
         except FileNotFoundError:
             raise CalibrationError(f"{path}: calibration file not found") from None
+        except IsADirectoryError:
+            raise CalibrationError(f"{path}: is a folder, not a calibration JSON file") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
         return cls.from_dict(data, source=str(path))

@@ -174,6 +174,8 @@ def _read_npy_heights(path: Path) -> np.ndarray:
         raise ScanError(f"{path}: cannot read the .npy array (corrupt or truncated file: {exc})") from None
     if heights.ndim != 2:
         raise ScanError(f"{path}: a height matrix has 2 dimensions, got shape {heights.shape}")
+    if heights.size == 0:
+        raise ScanError(f"{path}: the height matrix is empty, shape {heights.shape}")
     if not np.issubdtype(heights.dtype, np.number):
         raise ScanError(f"{path}: a height matrix holds numbers, got dtype {heights.dtype}")
     return heights.astype(np.float64)
