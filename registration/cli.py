@@ -147,6 +147,104 @@ def demo(out_dir, seed):
     click.echo(f"scan {png}, ground truth {png.with_suffix('').with_suffix('.gt.json')}, picture {picture}")
 
 
+# --------------------------------------------------------------------------- database
+@main.command("build-db")
+@click.argument("model", required=False, type=click.Path(dir_okay=False))
+@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Database file to write (.npz).")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="The scanner's calibration JSON: sets the templates' pixel pitch (default: the thesis's).")
+@click.option("--step", "step_deg", default=5.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Angular step in degrees (10: about the thesis's 690 templates, 5: its 2600).")
+@click.option("--sampling", type=click.Choice(["auto", "grid", "so3"]), default="auto", show_default=True,
+              help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
+@click.option("--symmetry", default="auto", show_default=True,
+              help="auto (detect from the mesh), none, axial (continuous), or n for n-fold.")
+@click.option("--axis", default="0,0,1", show_default=True, help="Symmetry axis in the model frame, for --symmetry.")
+@click.option("--scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Factor from the model's units to mm (1000 for metres).")
+@click.option("--occlusion/--no-occlusion", default=False, show_default=True,
+              help="Render what the scanner's camera sees, with its self-occlusion under the triangulation angle.")
+@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=float,
+              help="Triangulation angle, for --occlusion.")
+@click.option("--camera-side", type=click.Choice(["+y", "-y"]), default="+y", show_default=True,
+              help="Camera side, for --occlusion.")
+def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, scale, occlusion, angle_deg,
+             camera_side):
+    """Build the pose reference database of depth templates from a part's mesh (default: the bundled bolt)."""
+    from tqdm import tqdm
+
+    from database.build import DatabaseConfig, build_database
+    from database.render import Occlusion
+
+    mesh, name, declared = _load_model(model, scale)
+    config = DatabaseConfig(
+        step_deg=step_deg, sampling=sampling,
+        symmetry=_parse_symmetry(symmetry, axis, declared),
+        occlusion=Occlusion(angle_deg, 1 if camera_side == "+y" else -1) if occlusion else None)
+    calibration = load_calibration(calibration_path) or Calibration()
+    with tqdm(desc="build-db", unit="template") as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done)
+        db = build_database(mesh, calibration, config, part_name=name, progress=progress)
+    db.save(out)
+    kind = db.header["sampling"]["kind"]
+    click.echo(f"wrote {out}: {len(db)} templates of {name} ({kind}, {step_deg:g} deg), "
+               f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.header['symmetry']}")
+
+
+@main.command("show-db")
+@click.argument("db_path", metavar="DB", type=click.Path(dir_okay=False))
+@click.option("-o", "--out", type=click.Path(dir_okay=False), help="PNG to write (default: DB.montage.png).")
+@click.option("--count", default=64, show_default=True, type=click.IntRange(min=1),
+              help="Templates to show, spread over the database.")
+def show_db(db_path, out, count):
+    """Write a PNG montage of a database's templates (as thesis Fig. 28)."""
+    from database.montage import save_montage
+    from database.store import TemplateDatabase
+
+    db = TemplateDatabase.load(db_path)
+    out = Path(out) if out else Path(db_path).with_suffix(".montage.png")
+    save_montage(db, out, count)
+    click.echo(f"wrote {out}")
+
+
+def _load_model(model: str | None, scale: float):
+    """Mesh, name and declared symmetry (None: to be detected) of the part to build for."""
+    from scanner.parts import bundled_bolt
+
+    if model is None:
+        bolt = bundled_bolt()
+        return bolt.mesh, bolt.name, bolt.symmetry
+    from database.mesh import load_mesh
+
+    return load_mesh(model, scale), Path(model).stem, None
+
+
+def _parse_symmetry(text: str, axis_text: str, declared):
+    import numpy as np
+
+    from scanner.parts import Symmetry
+
+    try:
+        axis = np.array([float(a) for a in axis_text.split(",")])
+    except ValueError:
+        raise UserError(f"--axis must be three numbers like 0,0,1, got {axis_text!r}") from None
+    if axis.shape != (3,) or not np.linalg.norm(axis) > 0:
+        raise UserError(f"--axis must be three numbers, not all zero, like 0,0,1, got {axis_text!r}")
+    axis = axis / np.linalg.norm(axis)
+    text = text.strip().lower()
+    if text == "auto":
+        return declared  # None: detect from the mesh
+    if text == "none":
+        return Symmetry(axis, 1)
+    if text == "axial":
+        return Symmetry(axis, 0)
+    if text.isdigit() and int(text) >= 1:
+        return Symmetry(axis, int(text))
+    raise UserError(f"--symmetry must be auto, none, axial or a fold number n >= 1, got {text!r}")
+
+
 def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):
     import numpy as np
 
