@@ -84,10 +84,22 @@ def check_mesh(mesh: trimesh.Trimesh, source: str = "mesh") -> list[str]:
 
 
 def mesh_sha256(mesh: trimesh.Trimesh) -> str:
-    """SHA-256 of the mesh's vertices (float64) and faces (int64): the same for the same geometry in any format."""
+    """SHA-256 of the mesh's geometry: the same for the same triangles whatever the file format or vertex order.
+
+    Vertices are sorted, faces renumbered to match, each face turned (keeping its
+    orientation) to start at its smallest index, and the faces sorted, before hashing.
+    """
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    order = np.lexsort(vertices.T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    faces = rank[np.asarray(mesh.faces, dtype=np.int64)]
+    start = np.argmin(faces, axis=1)
+    faces = np.stack([np.roll(face, -k) for face, k in zip(faces, start)]) if len(faces) else faces
+    faces = faces[np.lexsort(faces.T[::-1])]
     digest = hashlib.sha256()
-    digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
-    digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    digest.update(np.ascontiguousarray(vertices[order]).tobytes())
+    digest.update(np.ascontiguousarray(faces).tobytes())
     return digest.hexdigest()
 
 

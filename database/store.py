@@ -114,9 +114,13 @@ class TemplateDatabase:
         path = Path(path)
         if not path.is_file():
             raise DatabaseError(f"{path}: database file not found")
+        if not zipfile.is_zipfile(path):
+            raise DatabaseError(f"{path}: not a binpick database (.npz archive), or a corrupt or truncated one")
         try:
             with np.load(path, allow_pickle=False) as data:
                 header = json.loads(str(data["header"]))
+                if not isinstance(header, dict):
+                    raise DatabaseError(f"{path}: the database header is not a JSON object")
                 version = header.get("format_version")
                 if version != FORMAT_VERSION:
                     raise DatabaseError(

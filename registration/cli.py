@@ -29,7 +29,7 @@ USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ScanError, Calibratio
 
 
 class BinpickGroup(click.Group):
-    """A click group that turns bad-input exceptions into one-line messages."""
+    """A click group that turns bad input, its own usage errors included, into one-line messages."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -37,6 +37,23 @@ class BinpickGroup(click.Group):
         except USER_ERRORS as exc:
             click.echo(f"binpick: error: {_one_line(exc)}", err=True)
             ctx.exit(EXIT_BAD_INPUT)
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.UsageError as exc:  # a bad option or argument: one line, and where to look
+            command = f" {exc.ctx.info_name}" if exc.ctx and exc.ctx.parent else ""
+            click.echo(f"binpick: error: {_one_line(exc.format_message())} (see binpick{command} --help)", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except click.exceptions.ClickException as exc:
+            click.echo(f"binpick: error: {_one_line(exc.format_message())}", err=True)
+            sys.exit(exc.exit_code)
+        except click.exceptions.Abort:
+            click.echo("binpick: aborted", err=True)
+            sys.exit(EXIT_FAILURES)
+        sys.exit(result if isinstance(result, int) else 0)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -153,7 +170,8 @@ def demo(out_dir, seed):
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Database file to write (.npz).")
 @click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
               help="The scanner's calibration JSON: sets the templates' pixel pitch (default: the thesis's).")
-@click.option("--step", "step_deg", default=5.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--step", "step_deg", default=5.0, show_default=True,
+              type=click.FloatRange(min=0, max=90, min_open=True),
               help="Angular step in degrees (10: about the thesis's 690 templates, 5: its 2600).")
 @click.option("--sampling", type=click.Choice(["auto", "grid", "so3"]), default="auto", show_default=True,
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")

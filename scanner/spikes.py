@@ -98,18 +98,18 @@ def lower_virtual_plane(heights: np.ndarray, max_spike_px: int = 100, step_mm: f
     return float(top - steps * step_mm)
 
 
-def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_spike_px: int = 100) -> np.ndarray:
+def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_spike_px: int = 100,
+                labels: tuple[np.ndarray, int] | None = None) -> np.ndarray:
     """Spike pixels: surface patches that lie wholly above the virtual plane, are no larger
     than `max_spike_px` and stand apart from everything around them by a jump of more than
-    `min_jump_mm` (see `continuous_components`).
+    `min_jump_mm` (see `continuous_components`, whose result may be passed as `labels`).
 
     Returns
     -------
     (H, W) ndarray of bool
     """
-    labels, n = continuous_components(heights, min_jump_mm)
-    index = np.arange(1, n + 1)
-    lowest = np.asarray(ndimage.minimum(heights, labels, index)).reshape(-1)
+    labels, n = labels if labels is not None else continuous_components(heights, min_jump_mm)
+    lowest = np.asarray(ndimage.minimum(heights, labels, np.arange(1, n + 1))).reshape(-1)
     sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
     is_spike = np.concatenate([[False], (lowest > plane_mm) & (sizes <= max_spike_px)])
     return is_spike[labels]
@@ -145,9 +145,10 @@ def continuous_components(heights: np.ndarray, max_jump_mm: float) -> tuple[np.n
     return labels, int(n)
 
 
-def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float) -> np.ndarray:
+def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float,
+                     labels: tuple[np.ndarray, int] | None = None) -> np.ndarray:
     """Pixels of surface patches smaller than `min_blob_px` (see `continuous_components`)."""
-    labels, n = continuous_components(heights, max_jump_mm)
+    labels, n = labels if labels is not None else continuous_components(heights, max_jump_mm)
     sizes = np.bincount(labels.ravel(), minlength=n + 1)
     small = sizes < min_blob_px
     small[0] = False
@@ -172,10 +173,12 @@ def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeCo
     config = config or SpikeConfig()
     step = config.step_mm or z_scale_mm
     plane = lower_virtual_plane(heights, config.max_spike_px, step)
-    spikes = find_spikes(heights, plane, config.min_jump_mm, config.max_spike_px)
+    # One labelling serves both: spikes are patches of their own, so removing them leaves the others as they are.
+    labels = continuous_components(heights, config.min_jump_mm)
+    spikes = find_spikes(heights, plane, config.min_jump_mm, config.max_spike_px, labels)
     cleaned = np.where(spikes, np.nan, heights)
     if spikes.any():  # the top may have rested on a spike's flank: lower the plane again without them
         plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
-    blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm)
+    blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm, labels) & ~spikes
     cleaned[blobs] = np.nan
     return SpikeResult(cleaned, spikes, blobs, plane)
