@@ -73,7 +73,8 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     """
     calibration = calibration or Calibration()
     config = config or DatabaseConfig()
-    symmetry = config.symmetry or detect_symmetry(mesh, config.symmetry_tolerance_mm)
+    mesh_symmetry = detect_symmetry(mesh, config.symmetry_tolerance_mm)
+    symmetry = config.symmetry or mesh_symmetry
     sampling = choose_sampling(config.sampling, symmetry)
     rotations = sample_orientations(sampling, config.step_deg, symmetry)
     grid = TemplateGrid.for_part(float(np.linalg.norm(mesh.vertices, axis=1).max()), calibration, config.margin_px)
@@ -85,6 +86,8 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
         "mesh_sha256": mesh_sha256(mesh),
         "sampling": {"kind": sampling, "step_deg": config.step_deg},
         "symmetry": symmetry.to_dict(),
+        # The mesh's exact symmetry, which may be less than the one sampled (the bolt's hex head).
+        "mesh_symmetry": mesh_symmetry.to_dict(),
         "occlusion": None if config.occlusion is None else {
             "triangulation_angle_deg": config.occlusion.triangulation_angle_deg,
             "camera_side": config.occlusion.camera_side},

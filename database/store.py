@@ -53,7 +53,8 @@ class TemplateDatabase:
     calibration : Calibration
         The scanner calibration the templates were rendered for.
     header : dict
-        Everything else: ``mesh_sha256``, ``part``, ``sampling``, ``symmetry``, ``occlusion``.
+        Everything else: ``mesh_sha256``, ``part``, ``sampling``, ``symmetry`` (assumed by
+        the sampling), ``mesh_symmetry`` (the mesh's own), ``occlusion``.
     """
 
     rotations: np.ndarray
@@ -77,6 +78,11 @@ class TemplateDatabase:
     @property
     def symmetry(self) -> Symmetry:
         return Symmetry.from_dict(self.header["symmetry"])
+
+    @property
+    def mesh_symmetry(self) -> Symmetry:
+        """The mesh's exact symmetry (can be less than `symmetry`, which the sampling assumed)."""
+        return Symmetry.from_dict(self.header.get("mesh_symmetry", self.header["symmetry"]))
 
     @property
     def mesh(self) -> trimesh.Trimesh:

@@ -1,0 +1,299 @@
+"""The main job: from a range image to ranked, refined 6-DoF poses of parts to pick.
+
+    scan ──spikes──▶ true top ──segment──▶ topmost part ──NCC──▶ rough poses ──ICP──▶ refined poses
+                                                                          └──depth check──▶ picks
+
+`Locator` holds what a database needs precomputed (flattened templates, model
+surface points, a raycaster of the mesh); `locate` is the one-call form. Every
+threshold derives from the part and the calibration in `LocateConfig.for_database`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage
+
+from database.store import TemplateDatabase
+from scanner.scan import Scan, ScanError, organized_points
+from scanner.shadows import Camera, estimate_camera
+from scanner.spikes import SpikeConfig, remove_spikes
+
+from .metrics import rotation_error_deg
+from .pose import PoseEstimate
+from .refine import ModelSurface, RefineConfig, best_spin, refine_pose
+from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
+from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
+from .verify import PosedModel, VerifyConfig, verify_pose
+
+
+@dataclass(frozen=True)
+class LocateConfig:
+    """Everything `locate` needs to know, one typed object per stage.
+
+    Build it with `LocateConfig.for_database` (thresholds from the part and the
+    calibration) and change what you need with `dataclasses.replace`.
+
+    Attributes
+    ----------
+    spikes, segment, rough, refine, verify
+        The stages' settings.
+    max_candidates : int
+        Parts examined per scan, from the top down.
+    max_picks : int
+        Picks returned at most.
+    roi_mm : (x0, y0, x1, y1) or None
+        Region of interest in the scanner frame; pixels outside (a bin's rim, the
+        conveyor) are never parts.
+    camera : Camera or None
+        The scanner's triangulation angle and camera side; None reads them off each
+        scan's shadows (`scanner.shadows.estimate_camera`).
+    source_depth_mm : float
+        Scan pixels farther than this from the rough model's surface are not given to ICP.
+    source_margin_px : int
+        ...nor pixels farther than this outside its footprint.
+    """
+
+    spikes: SpikeConfig
+    segment: SegmentConfig
+    rough: RoughConfig
+    refine: RefineConfig
+    verify: VerifyConfig
+    max_candidates: int = 4
+    max_picks: int = 1
+    roi_mm: tuple[float, float, float, float] | None = None
+    camera: Camera | None = None
+    source_depth_mm: float = 2.0
+    source_margin_px: int = 2
+
+    @classmethod
+    def for_database(cls, database: TemplateDatabase, **overrides) -> "LocateConfig":
+        """Defaults derived from the database's part (diameter, template areas) and calibration (pitch)."""
+        calibration = database.calibration
+        pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+        diameter = database.part_diameter_mm
+        step = float(database.header.get("sampling", {}).get("step_deg", 5.0))
+        config = cls(
+            spikes=SpikeConfig(),
+            segment=SegmentConfig.for_part(diameter, database.mask.reshape(len(database), -1).sum(axis=1),
+                                           calibration),
+            rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step),
+            refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
+                                # the rough pose is off by up to half a grid step and a few pixels
+                                max_shift_mm=8 * pitch, max_turn_deg=3 * step),
+            verify=VerifyConfig(agree_mm=pitch),
+            source_depth_mm=4 * pitch,
+        )
+        return replace(config, **overrides)
+
+
+@dataclass
+class LocateResult:
+    """Picks of one scan, with what it took.
+
+    Attributes
+    ----------
+    picks : list of PoseEstimate
+        Best pick first; empty if nothing is pickable.
+    timing_ms : dict
+        Milliseconds spent in "segment", "ncc", "icp" (refinement and depth check) and "total".
+    candidates : list of Candidate
+        Every part segmented, picked or not.
+    rejected : list of PoseEstimate
+        Best hypotheses of candidates that failed the depth check.
+    """
+
+    picks: list[PoseEstimate]
+    timing_ms: dict
+    candidates: list[Candidate] = field(default_factory=list)
+    rejected: list[PoseEstimate] = field(default_factory=list)
+
+
+class Locator:
+    """The registration pipeline for one database.
+
+    Parameters
+    ----------
+    database : TemplateDatabase
+    config : LocateConfig, optional
+        Default: `LocateConfig.for_database(database)`.
+    """
+
+    def __init__(self, database: TemplateDatabase, config: LocateConfig | None = None):
+        self.database = database
+        self.config = config or LocateConfig.for_database(database)
+        self.index = TemplateIndex.build(database, self.config.rough.coarse_factor)
+        mesh = database.mesh
+        pitch = min(database.calibration.x_pitch_mm, database.calibration.y_pitch_mm)
+        self.surface = ModelSurface(mesh, spacing_mm=pitch)
+        self.model = PosedModel(mesh)
+        self.symmetry = database.symmetry
+        self.spin_period_deg = skipped_turn_deg(database.symmetry, database.mesh_symmetry)
+
+    def locate(self, scan: Scan) -> LocateResult:
+        """Find the parts to pick in `scan`, best first (see the module's description)."""
+        clock = _Clock()
+        self.database.check_calibration(scan.calibration, scan.source)
+        if not scan.valid.any():
+            raise ScanError(f"{scan.source}: the scan has no valid pixels")
+        config, calibration = self.config, scan.calibration
+
+        cleaned = remove_spikes(scan.heights, calibration.z_scale_mm, config.spikes).heights
+        camera = config.camera or estimate_camera(cleaned, calibration)
+        exclude = self.region_outside(scan) | oversized_tops(cleaned, calibration, config.segment,
+                                                             config.spikes.max_spike_px, calibration.z_scale_mm)
+        clock.lap("segment")
+        result = LocateResult([], {})
+        for _ in range(config.max_candidates):
+            with clock.counting("segment"):
+                candidate = segment_topmost(cleaned, calibration, config.segment, exclude, config.spikes.max_spike_px)
+            if candidate is None:
+                break
+            result.candidates.append(candidate)
+            with clock.counting("ncc"):
+                hypotheses = self.rough(cleaned, exclude, candidate, scan)
+            with clock.counting("icp"):
+                estimate, accepted = self.best_refined(cleaned, exclude, candidate, hypotheses, scan, camera)
+            if estimate is not None:
+                (result.picks if accepted else result.rejected).append(estimate)
+            taken = candidate.mask if estimate is None else candidate.mask | estimate.footprint
+            exclude = exclude | ndimage.binary_dilation(taken, iterations=config.source_margin_px)
+            if len(result.picks) >= config.max_picks:
+                break
+        result.picks.sort(key=lambda p: -p.confidence)
+        result.timing_ms = clock.totals()
+        return result
+
+    # -- the stages ------------------------------------------------------------------
+    def region_outside(self, scan: Scan) -> np.ndarray:
+        """Pixels outside the region of interest."""
+        outside = np.zeros(scan.shape, bool)
+        if self.config.roi_mm is None:
+            return outside
+        x0, y0, x1, y1 = self.config.roi_mm
+        cal = scan.calibration
+        cols = np.arange(scan.shape[1]) * cal.x_pitch_mm
+        rows = np.arange(scan.shape[0]) * cal.y_pitch_mm
+        inside = ((rows >= y0) & (rows <= y1))[:, None] & ((cols >= x0) & (cols <= x1))[None, :]
+        return ~inside
+
+    def rough(self, heights: np.ndarray, exclude: np.ndarray, candidate: Candidate, scan: Scan) -> list[Hypothesis]:
+        """NCC rough poses around the candidate."""
+        searchable = np.isfinite(heights) & ~exclude
+        return rough_poses(heights, searchable, candidate.mask, self.index, scan.calibration,
+                           self.config.rough, distance=self.rotation_distance)
+
+    def best_refined(self, heights: np.ndarray, exclude: np.ndarray, candidate: Candidate,
+                     hypotheses: list[Hypothesis], scan: Scan,
+                     camera: Camera | None) -> tuple[PoseEstimate | None, bool]:
+        """Refine every hypothesis and keep the one the scan agrees with best."""
+        best, best_key = None, None
+        for hypothesis in hypotheses:
+            points = self.source_points(heights, exclude, hypothesis.pose, scan)
+            if len(points) < 6:
+                continue
+            start = hypothesis.pose
+            if self.spin_period_deg:
+                start = best_spin(points, start, self.surface, self.symmetry.axis, self.spin_period_deg,
+                                  self.config.refine.spin_step_deg, self.config.refine.correspondence_mm[0])
+            refined = refine_pose(points, start, self.surface, self.config.refine)
+            verdict = verify_pose(heights, self.model, refined.pose, scan.calibration, self.config.verify, camera)
+            estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
+                                    refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
+                                    candidate.algorithm, refined.unobserved, candidate.mask, verdict.footprint)
+            key = (verdict.accepted, verdict.confidence - verdict.violated, -refined.rmse_mm)
+            if best_key is None or key > best_key:
+                best, best_key = estimate, key
+            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
+                break  # the scan agrees with it so well that no other hypothesis can do better
+        return best, bool(best_key and best_key[0])
+
+    def source_points(self, heights: np.ndarray, exclude: np.ndarray, pose: np.ndarray, scan: Scan) -> np.ndarray:
+        """Scan points near the model at `pose`: within its dilated footprint and close to its surface."""
+        model = self.model.heights(pose, scan.calibration)
+        footprint = np.isfinite(model)
+        if not footprint.any():
+            return np.zeros((0, 3))
+        near = ndimage.binary_dilation(footprint, iterations=self.config.source_margin_px)
+        _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
+        reference = model[r, c]
+        close = near & np.isfinite(heights) & ~exclude & (np.abs(heights - reference) <= self.config.source_depth_mm)
+        return organized_points(heights, scan.calibration)[close]
+
+    def rotation_distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        return rotation_error_deg(a, b, self.symmetry)
+
+
+def skipped_turn_deg(sampled, mesh) -> float:
+    """The turn about the axis that the sampling took as a symmetry but the mesh does not have (0 if none).
+
+    The bolt is sampled as if round about its axis, but its head is a hexagon: the
+    turn to search is one period of the mesh's own symmetry, 60 degrees.
+    """
+    if not sampled.continuous or mesh.continuous:
+        return 0.0
+    same_axis = abs(float(np.dot(sampled.axis, mesh.axis))) > 1 - 1e-6
+    return 360.0 / mesh.order if same_axis and mesh.order > 1 else 360.0
+
+
+def locate(scan: Scan, database: TemplateDatabase, config: LocateConfig | None = None) -> list[PoseEstimate]:
+    """Ranked, refined poses of the parts to pick in `scan`; an empty bin gives an empty list.
+
+    Parameters
+    ----------
+    scan : Scan
+    database : TemplateDatabase
+        Built for the scan's calibration (pixel pitch); refused otherwise.
+    config : LocateConfig, optional
+
+    Returns
+    -------
+    list of PoseEstimate
+        Best pick first.
+    """
+    return _locator(database, config).locate(scan).picks
+
+
+_LOCATORS: dict[tuple[int, int], Locator] = {}
+
+
+def _locator(database: TemplateDatabase, config: LocateConfig | None) -> Locator:
+    """A `Locator` per database and config, kept for repeated calls."""
+    key = (id(database), id(config))
+    if key not in _LOCATORS or _LOCATORS[key].database is not database:
+        _LOCATORS.clear()
+        _LOCATORS[key] = Locator(database, config)
+    return _LOCATORS[key]
+
+
+class _Clock:
+    """Wall-clock time per stage, in milliseconds."""
+
+    def __init__(self):
+        self.start = self.last = time.perf_counter()
+        self.spent: dict[str, float] = {"segment": 0.0, "ncc": 0.0, "icp": 0.0}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.spent[stage] = self.spent.get(stage, 0.0) + (now - self.last) * 1e3
+        self.last = now
+
+    def counting(self, stage: str):
+        clock = self
+
+        class _Span:
+            def __enter__(self):
+                clock.last = time.perf_counter()
+
+            def __exit__(self, *exc):
+                clock.lap(stage)
+
+        return _Span()
+
+    def totals(self) -> dict:
+        totals = {k: round(v, 2) for k, v in self.spent.items()}
+        totals["total"] = round((time.perf_counter() - self.start) * 1e3, 2)
+        return totals

@@ -1,0 +1,209 @@
+"""Refinement of a rough pose by ICP between the part's mesh and the scan (Park et al. 2010).
+
+Open3D's point-to-plane ICP with a robust (Tukey) kernel aligns the scan points
+near the posed model to points sampled on the mesh that face the scanner, in a few
+rounds of shrinking correspondence distance; each round recomputes which model
+points face the scanner.
+
+A part seen from one side may not pin down all six degrees of freedom: the flat top
+of a bolt standing on its head lets ICP slide sideways by centimetres. After ICP the
+normals of the final correspondences show along which directions the visible
+surface observes a translation; the origin moves only along those, keeps the rough
+pose's position along the others, and may not move or turn beyond a bound at all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Settings of the ICP refinement.
+
+    Attributes
+    ----------
+    correspondence_mm : tuple of float
+        Maximum correspondence distance of each ICP round (coarse to fine).
+    iterations : int
+        ICP iterations per round.
+    kernel_mm : float
+        Scale of the Tukey kernel: residuals well beyond it stop counting.
+    facing_deg : float
+        Model points whose normals are within this of the scanner's direction (+z) are used.
+    observed_ratio : float
+        A translation direction counts as observed when its information is at least
+        this fraction of the best-observed direction's.
+    max_shift_mm : float
+        Refinement may move the model origin at most this far from the rough pose...
+    max_turn_deg : float
+        ...and turn it at most this much.
+    spin_step_deg : float
+        Step of the search over turns about the part's axis that the database's
+        sampling left out (see `best_spin`).
+    """
+
+    correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
+    iterations: int = 30
+    kernel_mm: float = 0.5
+    facing_deg: float = 88.0
+    observed_ratio: float = 0.02
+    max_shift_mm: float = 4.0
+    max_turn_deg: float = 15.0
+    spin_step_deg: float = 5.0
+
+
+@dataclass
+class Refinement:
+    """The result of refining one rough pose.
+
+    Attributes
+    ----------
+    pose : (4, 4) ndarray
+        Refined model -> scanner pose, mm.
+    fitness : float
+        Fraction of scan points with a model point within the last correspondence distance.
+    rmse_mm : float
+        RMS distance of those correspondences.
+    unobserved : int
+        Translation directions the visible surface did not pin down (kept from the rough pose).
+    clamped : bool
+        Whether the bound on the motion from the rough pose was hit.
+    """
+
+    pose: np.ndarray
+    fitness: float
+    rmse_mm: float
+    unobserved: int
+    clamped: bool
+
+
+class ModelSurface:
+    """Points and normals sampled on a part's mesh, in its model frame, for ICP.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    spacing_mm : float
+        About one point per `spacing_mm` x `spacing_mm` of surface.
+    seed : int
+    """
+
+    def __init__(self, mesh, spacing_mm: float, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        count = max(100, int(math.ceil(mesh.area / spacing_mm**2)))
+        areas = mesh.area_faces / mesh.area_faces.sum()
+        faces = rng.choice(len(mesh.faces), size=count, p=areas)
+        u, v = rng.random((2, count))
+        flip = u + v > 1
+        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+        tri = mesh.triangles[faces]
+        self.points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+        self.normals = np.asarray(mesh.face_normals)[faces]
+        self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
+        self.tree = cKDTree(self.points)
+
+    def facing(self, rotation: np.ndarray, facing_deg: float) -> np.ndarray:
+        """Indices of the points whose normal, turned by `rotation`, faces the scanner (+z)."""
+        return np.nonzero(self.normals @ rotation[2] > math.cos(math.radians(facing_deg)))[0]
+
+
+def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelSurface,
+                config: RefineConfig) -> Refinement:
+    """Refine `rough_pose` so that the model surface fits `scan_points` (N, 3, scanner frame).
+
+    ICP estimates the scanner -> model transform, the source being the scan and the
+    target the model surface (whose normals are exact).
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_points))
+    estimate = np.linalg.inv(rough_pose)
+    result, target_index = None, None
+    for distance in config.correspondence_mm:
+        rotation = np.linalg.inv(estimate)[:3, :3]
+        target_index = surface.facing(rotation, config.facing_deg)
+        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
+        target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
+        result = reg.registration_icp(
+            source, target, distance, estimate,
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=config.kernel_mm)),
+            reg.ICPConvergenceCriteria(max_iteration=config.iterations))
+        estimate = np.asarray(result.transformation)
+    pose = np.linalg.inv(estimate)
+    matched = np.asarray(result.correspondence_set)
+    normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
+    guarded, unobserved, clamped = guard_translation(rough_pose, pose, normals, config)
+    return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), unobserved, clamped)
+
+
+def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
+                      config: RefineConfig) -> tuple[np.ndarray, int, bool]:
+    """Keep ICP's motion of the origin only along directions the visible surface observes, within bounds.
+
+    Point-to-plane ICP learns about a translation along direction v only from
+    correspondences whose normals have a component along v: the information is
+    ``sum(n n^T)`` over the final correspondences' normals (scanner frame). Along its
+    weak eigenvectors (a flat top's in-plane directions, a cylinder's axis) the origin
+    stays where the rough pose put it. A motion longer than `max_shift_mm`, or a turn
+    larger than `max_turn_deg`, is scaled back to the bound.
+
+    Returns
+    -------
+    pose : (4, 4) ndarray
+    unobserved : int
+        Translation directions left to the rough pose (0 to 3).
+    clamped : bool
+    """
+    guarded = pose.copy()
+    shift = pose[:3, 3] - rough_pose[:3, 3]
+    unobserved = 3
+    if len(normals) >= 3:
+        values, vectors = np.linalg.eigh(normals.T @ normals)
+        weak = values < config.observed_ratio * values.max()
+        unobserved = int(weak.sum())
+        shift -= vectors[:, weak] @ (vectors[:, weak].T @ shift)
+    else:
+        shift[:] = 0.0
+    clamped = False
+    length = float(np.linalg.norm(shift))
+    if length > config.max_shift_mm:
+        shift *= config.max_shift_mm / length
+        clamped = True
+    turn = Rotation.from_matrix(pose[:3, :3] @ rough_pose[:3, :3].T)
+    angle = math.degrees(turn.magnitude())
+    if angle > config.max_turn_deg:
+        turn = Rotation.from_rotvec(turn.as_rotvec() * config.max_turn_deg / angle)
+        guarded[:3, :3] = turn.as_matrix() @ rough_pose[:3, :3]
+        clamped = True
+    guarded[:3, 3] = rough_pose[:3, 3] + shift
+    return guarded, unobserved, clamped
+
+
+def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, axis: np.ndarray,
+              period_deg: float, step_deg: float, tolerance_mm: float) -> np.ndarray:
+    """The pose turned about the part's own `axis` (model frame, through the origin) that fits the scan best.
+
+    The database's orientation sampling may leave out a turn about an axis the part is
+    only nearly symmetric about (the bolt's hex head); this tries every `step_deg` over
+    one `period_deg` (60 for a hexagon) and keeps the turn whose model surface lies
+    closest to the scan points (distances truncated at `tolerance_mm`).
+    """
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    best, best_cost = pose, np.inf
+    for angle in np.arange(0.0, period_deg - 1e-9, step_deg):
+        turned = pose.copy()
+        turned[:3, :3] = pose[:3, :3] @ Rotation.from_rotvec(axis * math.radians(angle)).as_matrix()
+        inverse = np.linalg.inv(turned)
+        local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]
+        distance, _ = surface.tree.query(local, distance_upper_bound=tolerance_mm)
+        cost = float(np.mean(np.minimum(distance, tolerance_mm) ** 2))
+        if cost < best_cost:
+            best, best_cost = turned, cost
+    return best

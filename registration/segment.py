@@ -1,0 +1,338 @@
+"""Segmentation of the topmost part (thesis §3.4, both of its algorithms).
+
+    spikes removed ──▶ oversized tops (bin rim, an empty floor) set aside ──▶ true top
+    ──▶ cut below the top ──▶ crop window around the highest point ──▶ depth edges,
+    dilated and bridged ──▶ labels ──▶ algorithm 1: one label of a part's size
+                                    └▶ algorithm 2: finer edges; master label (highest
+                                       mean), drop low labels, join labels whose
+                                       centres are closer than half the part
+
+Every threshold comes from the part (its diameter and the pixel areas of its
+templates) and the calibration (pixel pitch), through `SegmentConfig.for_part`; the
+thesis's pixel counts (400-800 px, 30 px, 50 px) were these values for one bolt at
+2 px/mm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from skimage import measure, morphology
+
+from scanner.calibration import Calibration
+from scanner.spikes import continuous_components, lower_virtual_plane
+
+EIGHT = np.ones((3, 3), dtype=bool)
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Thresholds of the segmentation, in mm and pixels of the scan.
+
+    Attributes
+    ----------
+    cut_depth_mm : float
+        What lies deeper than this below the top is cut away. The part's diameter:
+        the whole topmost part stays, however it is tilted.
+    window_half_mm : float
+        Half the side of the crop window around the highest point (thesis: 25 mm for
+        a 24 mm bolt): the part's diameter.
+    edge_jump_mm : float
+        A height step between neighbouring pixels that makes an edge (algorithm 1).
+    fine_edge_jump_mm : float
+        The finer step of algorithm 2, half the first (as in the thesis), which splits
+        a part into its features (bolt: head and shank).
+    min_area_px, max_area_px : int
+        A label of a whole part covers this many pixels (thesis: 400-800 px).
+    fragment_area_px : int
+        Smallest label algorithm 2 keeps (thesis: 100 px).
+    join_distance_mm : float
+        Algorithm 2 joins labels whose centres are closer than this (thesis: 15 mm):
+        half the part's diameter.
+    master_fraction : float
+        Algorithm 2 drops labels whose mean height above the cut is below this
+        fraction of the master label's (thesis: 20 %).
+    top_band_mm : float
+        Depth of the band below a structure's top that `oversized_tops` measures.
+    max_top_extent_mm : float
+        A band wider than this cannot be the top of one part (a bin rim, an empty floor).
+    """
+
+    cut_depth_mm: float
+    window_half_mm: float
+    edge_jump_mm: float
+    fine_edge_jump_mm: float
+    min_area_px: int
+    max_area_px: int
+    fragment_area_px: int
+    join_distance_mm: float
+    master_fraction: float = 0.2
+    top_band_mm: float = 3.0
+    max_top_extent_mm: float = 30.0
+
+    @classmethod
+    def for_part(cls, diameter_mm: float, template_areas_px: np.ndarray, calibration: Calibration,
+                 edge_angle_deg: float = 75.0) -> "SegmentConfig":
+        """Thresholds for a part of `diameter_mm` whose templates cover `template_areas_px` pixels.
+
+        Parameters
+        ----------
+        diameter_mm : float
+            Twice the largest distance of the part's surface from its origin.
+        template_areas_px : ndarray
+            Pixels of every template's mask (what a part alone shows in each orientation).
+        calibration : Calibration
+        edge_angle_deg : float
+            A surface steeper than this between two pixels counts as an edge.
+        """
+        pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+        jump = pitch * math.tan(math.radians(edge_angle_deg))
+        areas = np.asarray(template_areas_px)
+        return cls(
+            cut_depth_mm=diameter_mm,
+            window_half_mm=diameter_mm,
+            edge_jump_mm=jump,
+            fine_edge_jump_mm=jump / 2,
+            # Shadows and neighbours hide up to half of a part; edges eat its outline.
+            min_area_px=int(0.4 * areas.min()),
+            max_area_px=int(1.1 * areas.max()),
+            fragment_area_px=int(0.1 * areas.min()),
+            join_distance_mm=diameter_mm / 2,
+            max_top_extent_mm=1.1 * diameter_mm,
+        )
+
+
+@dataclass
+class Candidate:
+    """A segmented part: the pixels that registration matches against the database.
+
+    Attributes
+    ----------
+    mask : (H, W) bool ndarray
+        The part's pixels in the whole scan.
+    algorithm : int
+        1 if a single label was a whole part, 2 if labels had to be joined (thesis §3.4).
+    top_mm : float
+        Height of the true top the segmentation started from.
+    window : tuple of slice
+        The crop window, in scan pixels.
+    """
+
+    mask: np.ndarray
+    algorithm: int
+    top_mm: float
+    window: tuple[slice, slice]
+    labels: list[int] = field(default_factory=list)
+
+    @property
+    def area_px(self) -> int:
+        return int(self.mask.sum())
+
+
+def oversized_tops(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
+                   max_spike_px: int = 100, step_mm: float = 0.01) -> np.ndarray:
+    """Structures whose top is wider than any part's: a bin rim higher than the parts, an empty floor.
+
+    From the true top down: the band `top_band_mm` deep below the top is split at depth
+    edges and labelled; a label wider than `max_top_extent_mm` is set aside, and the
+    search goes on with what is left, until the top is narrow enough to be a part's.
+
+    Returns
+    -------
+    (H, W) bool ndarray
+        The pixels set aside.
+    """
+    aside = np.zeros(heights.shape, bool)
+    rest = heights.copy()
+    while np.isfinite(rest).sum() > max_spike_px:
+        top = lower_virtual_plane(rest, max_spike_px, step_mm)
+        band = np.isfinite(rest) & (rest > top - config.top_band_mm)
+        labels = label_regions(rest, band, config.edge_jump_mm)
+        wide = [r.label for r in measure.regionprops(labels)
+                if _bbox_diagonal_mm(r.bbox, calibration) > config.max_top_extent_mm]
+        if not wide:
+            break
+        found = np.isin(labels, wide)
+        aside |= found
+        rest[found] = np.nan
+    return aside
+
+
+def cut_below(heights: np.ndarray, top_mm: float, depth_mm: float) -> np.ndarray:
+    """(H, W) bool: valid pixels within `depth_mm` of the top."""
+    return np.isfinite(heights) & (heights > top_mm - depth_mm)
+
+
+def crop_window(shape: tuple[int, int], centre_px: tuple[int, int], half_mm: float,
+                calibration: Calibration) -> tuple[slice, slice]:
+    """The window of `half_mm` on every side of `centre_px` (row, col), clipped to the image."""
+    half_r = math.ceil(half_mm / calibration.y_pitch_mm)
+    half_c = math.ceil(half_mm / calibration.x_pitch_mm)
+    r, c = centre_px
+    return (slice(max(0, r - half_r), min(shape[0], r + half_r + 1)),
+            slice(max(0, c - half_c), min(shape[1], c + half_c + 1)))
+
+
+def depth_edges(heights: np.ndarray, jump_mm: float) -> np.ndarray:
+    """(H, W) bool: pixels with an 8-neighbour more than `jump_mm` higher or lower, or next to missing data."""
+    padded = np.pad(heights, 1, constant_values=np.nan)
+    rows, cols = heights.shape
+    edges = np.zeros(heights.shape, bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr == dc == 0:
+                continue
+            neighbour = padded[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols]
+            with np.errstate(invalid="ignore"):
+                edges |= np.abs(heights - neighbour) > jump_mm
+    return edges & np.isfinite(heights)
+
+
+def bridge(mask: np.ndarray) -> np.ndarray:
+    """Matlab's ``bwmorph(mask, 'bridge')``: set 0-pixels whose set neighbours are not connected to each other.
+
+    A 0-pixel is bridged when walking once around its 8 neighbours crosses from unset
+    to set more than once (the crossing number), and when its two opposite neighbours
+    are set with both between-pixels unset, the diagonal case.
+    """
+    padded = np.pad(mask, 1)
+    rows, cols = mask.shape
+    ring = [padded[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols]
+            for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1))]
+    crossings = sum((~ring[i] & ring[(i + 1) % 8]).astype(np.int8) for i in range(8))
+    return mask | (~mask & (crossings >= 2))
+
+
+def label_regions(heights: np.ndarray, keep: np.ndarray, jump_mm: float) -> np.ndarray:
+    """Label the kept pixels once depth edges (dilated by a pixel, then bridged) have split them."""
+    edges = bridge(morphology.dilation(depth_edges(np.where(keep, heights, np.nan), jump_mm), EIGHT))
+    return measure.label(keep & ~edges, connectivity=1)
+
+
+def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig) -> int | None:
+    """The label of the topmost part if it is whole: the highest label whose area is a part's; else None."""
+    best, best_top = None, -np.inf
+    for region in measure.regionprops(labels):
+        top = np.nanmax(heights[tuple(region.coords.T)])
+        if top > best_top:
+            best, best_top = region, top
+    if best is not None and config.min_area_px <= best.area <= config.max_area_px:
+        return best.label
+    return None
+
+
+def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibration: Calibration,
+                  config: SegmentConfig) -> list[int]:
+    """Labels that make up the topmost part when edges split it (thesis §3.4, second algorithm).
+
+    Labels smaller than a fragment, or larger than a whole part, are dropped; the master label is the one with the
+    highest mean height; labels whose mean height above the cut is under
+    `master_fraction` of the master's are dropped; the rest join the master if their
+    centres (middle of their bounding box, as in the thesis) lie closer to the
+    master's than `join_distance_mm`.
+    """
+    # A fragment is neither smaller than the smallest feature nor larger than a whole part (the floor).
+    regions = [r for r in measure.regionprops(labels)
+               if config.fragment_area_px <= r.area <= config.max_area_px
+               and _bbox_diagonal_mm(r.bbox, calibration) <= config.max_top_extent_mm]
+    if not regions:
+        return []
+    means = {r.label: float(np.nanmean(heights[tuple(r.coords.T)])) - cut_mm for r in regions}
+    master = max(regions, key=lambda r: means[r.label])
+    pitch = np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
+
+    def centre_mm(region) -> np.ndarray:
+        r0, c0, r1, c1 = region.bbox
+        return np.array([(r0 + r1 - 1) / 2, (c0 + c1 - 1) / 2]) * pitch
+
+    joined = [master.label]
+    for region in regions:
+        if region.label == master.label or means[region.label] < config.master_fraction * means[master.label]:
+            continue
+        if np.linalg.norm(centre_mm(region) - centre_mm(master)) < config.join_distance_mm:
+            joined.append(region.label)
+    return joined
+
+
+def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels: int = 2) -> np.ndarray:
+    """Grow `mask` back over the pixels that edge dilation took from it.
+
+    A pixel joins when it is valid and within `jump_mm` of a neighbour already in the
+    mask, for `pixels` rounds: the part's outline comes back, neighbours beyond a real
+    edge stay out.
+    """
+    grown = mask.copy()
+    padded_shape = heights.shape
+    for _ in range(pixels):
+        front = morphology.dilation(grown, EIGHT) & ~grown & np.isfinite(heights)
+        if not front.any():
+            break
+        close = np.zeros(padded_shape, bool)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr == dc == 0:
+                    continue
+                neighbour_in = np.roll(np.roll(grown, dr, axis=0), dc, axis=1)
+                neighbour_z = np.roll(np.roll(heights, dr, axis=0), dc, axis=1)
+                with np.errstate(invalid="ignore"):
+                    close |= neighbour_in & (np.abs(heights - neighbour_z) <= jump_mm)
+        grown |= front & close
+    return grown
+
+
+def segment_topmost(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
+                    exclude: np.ndarray | None = None, max_spike_px: int = 100) -> Candidate | None:
+    """The topmost part's pixels, following the thesis's two algorithms.
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Heights in mm with spikes removed (NaN for missing).
+    calibration : Calibration
+    config : SegmentConfig
+    exclude : (H, W) bool ndarray, optional
+        Pixels not to consider (outside the region of interest, the bin rim, parts already found).
+    max_spike_px : int
+        The virtual plane's N, for the true top.
+
+    Returns
+    -------
+    Candidate or None
+        None if nothing is left to segment.
+    """
+    usable = np.where(exclude, np.nan, heights) if exclude is not None else heights
+    if np.isfinite(usable).sum() <= max_spike_px:
+        return None
+    top = lower_virtual_plane(usable, max_spike_px, calibration.z_scale_mm)
+    keep = cut_below(usable, top, config.cut_depth_mm)
+    peak = np.unravel_index(np.nanargmax(np.where(keep, usable, -np.inf)), usable.shape)
+    window = crop_window(usable.shape, peak, config.window_half_mm, calibration)
+    local = np.where(keep[window], usable[window], np.nan)
+    cut = top - config.cut_depth_mm
+
+    labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
+    one = algorithm_one(labels, local, config)
+    if one is not None:
+        chosen, algorithm, used = labels == one, 1, [one]
+    else:
+        labels = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
+        used = algorithm_two(labels, local, cut, calibration, config)
+        if not used:
+            return None
+        chosen, algorithm = np.isin(labels, used), 2
+    mask = np.zeros(usable.shape, bool)
+    mask[window] = reclaim_edges(chosen, local, config.fine_edge_jump_mm)
+    return Candidate(mask, algorithm, float(top), window, used)
+
+
+def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration) -> float:
+    """Diagonal in mm of a (min_row, min_col, max_row, max_col) bounding box."""
+    r0, c0, r1, c1 = bbox
+    return math.hypot((r1 - r0) * calibration.y_pitch_mm, (c1 - c0) * calibration.x_pitch_mm)
+
+
+__all__ = ["Candidate", "SegmentConfig", "algorithm_one", "algorithm_two", "bridge", "continuous_components",
+           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "segment_topmost"]

@@ -1,0 +1,213 @@
+"""Depth-consistency check of a posed model against the scan (the depth and cover errors of Park et al.).
+
+The model is raycast at its pose onto the scan's pixel grid. On each pixel of its
+footprint the scan either
+
+- agrees: within `agree_mm` of the model's surface;
+- lies above it: something lies on the part there (it is covered, not free to pick);
+- lies below it: the scanner saw through where the model claims to be, so the
+  pose is wrong there (free-space violation);
+- is missing where the scanner could not have seen the model anyway (the camera's
+  line of sight passes under the model itself or the scanned surface, or the face
+  is too steep to return light): that says nothing;
+- is missing where the scanner should have seen the model: evidence against it.
+
+Around the footprint, a scan that carries on at the model's own height means the
+outline is not a part's edge (a flat template laid on the floor or on a rim).
+
+The confidence of a pick is the fraction of the judged pixels that agree; a
+hypothesis below `min_confidence`, covered by more than `max_covered`, or whose
+outline the scan carries on over more than `max_continued`, is not returned as a pick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from scanner.calibration import Calibration
+from scanner.scan import grid_normals, pixel_coordinates
+from scanner.shadows import Camera
+
+# Rays start this far above the posed model.
+RAY_MARGIN_MM = 5.0
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Settings of the depth-consistency check.
+
+    Attributes
+    ----------
+    agree_mm : float
+        Scan and model agree within this.
+    min_confidence : float
+        Least fraction of agreeing pixels for a pick.
+    max_covered : float
+        Most fraction of the footprint something may lie on for a pick.
+    min_measured : float
+        Least fraction of the footprint the scan must show, for any verdict.
+    edge_px : int
+        Footprint pixels this close to its outline are not judged (sub-pixel misplacement).
+    sure_confidence : float
+        A pick this confident ends the search among hypotheses.
+    steep_deg : float
+        Model faces steeper than this may drop out of the scan; missing data there says nothing.
+    ring_px : int
+        Width of the ring around the footprint where the outline is checked.
+    max_continued : float
+        Most fraction of the measured ring that may carry on at the model's height.
+    """
+
+    agree_mm: float = 0.5
+    min_confidence: float = 0.8
+    sure_confidence: float = 0.97
+    max_covered: float = 0.03
+    min_measured: float = 0.3
+    edge_px: int = 1
+    steep_deg: float = 65.0
+    ring_px: int = 2
+    max_continued: float = 0.5
+
+
+@dataclass
+class Verdict:
+    """How a posed model agrees with the scan.
+
+    Attributes
+    ----------
+    confidence : float
+        Agreeing pixels over judged pixels (measured, or missing where they should not be).
+    covered : float
+        Pixels where something lies above the part, over judged pixels.
+    violated : float
+        Pixels where the scan lies below the part, over judged pixels.
+    unexplained : float
+        Pixels missing where the scanner should have seen the part, over judged pixels.
+    continued : float
+        Measured ring pixels around the footprint at the model's height, over measured ring pixels.
+    measured : float
+        Measured footprint pixels over all footprint pixels.
+    footprint : (H, W) bool ndarray
+        Where the posed model is seen from above.
+    model_heights : (H, W) ndarray
+        The model's heights there (NaN elsewhere).
+    accepted : bool
+    """
+
+    confidence: float
+    covered: float
+    violated: float
+    unexplained: float
+    continued: float
+    measured: float
+    footprint: np.ndarray
+    model_heights: np.ndarray
+    accepted: bool
+
+
+class PosedModel:
+    """Raycasts a part's mesh at any pose onto a scan's pixel grid.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        The part in its model frame.
+    """
+
+    def __init__(self, mesh):
+        from scanner.ivc3d import raycasting_scene
+
+        self.scene = raycasting_scene([mesh])
+        self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
+
+    def heights(self, pose: np.ndarray, calibration: Calibration) -> np.ndarray:
+        """(H, W) heights of the model at `pose` seen from straight above; NaN off the model."""
+        import open3d as o3d
+
+        heights = np.full(calibration.shape, np.nan)
+        window = self.window(pose, calibration)
+        x, y = pixel_coordinates(calibration.shape, calibration)
+        x, y = x[window], y[window]
+        if x.size == 0:
+            return heights
+        start = pose[2, 3] + self.radius_mm + RAY_MARGIN_MM
+        inverse = np.linalg.inv(pose)
+        origins = np.stack([x.ravel(), y.ravel(), np.full(x.size, start)], axis=1) @ inverse[:3, :3].T + inverse[:3, 3]
+        directions = np.broadcast_to(-inverse[:3, 2], origins.shape)
+        rays = np.hstack([origins, directions]).astype(np.float32)
+        t_hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(x.shape)
+        heights[window] = np.where(np.isfinite(t_hit), start - t_hit, np.nan)
+        return heights
+
+    def window(self, pose: np.ndarray, calibration: Calibration) -> tuple[slice, slice]:
+        """The pixels the model can cover at `pose`: its bounding circle, clipped to the image."""
+        cx, cy = pose[0, 3] / calibration.x_pitch_mm, pose[1, 3] / calibration.y_pitch_mm
+        rx, ry = self.radius_mm / calibration.x_pitch_mm + 1, self.radius_mm / calibration.y_pitch_mm + 1
+        rows, cols = calibration.shape
+        return (slice(int(max(0, np.floor(cy - ry))), int(min(rows, np.ceil(cy + ry) + 1))),
+                slice(int(max(0, np.floor(cx - rx))), int(min(cols, np.ceil(cx + rx) + 1))))
+
+
+def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibration: Calibration,
+                config: VerifyConfig, camera: Camera | None = None) -> Verdict:
+    """Compare the scan with the model raycast at `pose` (see the module's description).
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Scan heights in mm (NaN: missing).
+    model : PosedModel
+    pose : (4, 4) ndarray
+    calibration : Calibration
+    config : VerifyConfig
+    camera : Camera, optional
+        The scanner's triangulation geometry, to tell shadows from missing surface;
+        without it every missing pixel is taken for a shadow.
+    """
+    model_heights = model.heights(pose, calibration)
+    footprint = np.isfinite(model_heights)
+    judged = ndimage.binary_erosion(footprint, iterations=config.edge_px) if config.edge_px else footprint
+    scanned = np.isfinite(heights)
+    measured = judged & scanned
+    difference = heights[measured] - model_heights[measured]
+    agree = int((np.abs(difference) <= config.agree_mm).sum())
+    above = int((difference > config.agree_mm).sum())
+    below = int((difference < -config.agree_mm).sum())
+    unexplained = 0
+    if camera is not None:
+        unseen = expected_missing(heights, model_heights, calibration, config, camera)
+        unexplained = int((judged & ~scanned & ~unseen).sum())
+    n = max(agree + above + below + unexplained, 1)
+    continued = outline_continued(heights, model_heights, footprint, config)
+    measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
+    confidence, covered = agree / n, above / n
+    accepted = (confidence >= config.min_confidence and covered <= config.max_covered
+                and measured_fraction >= config.min_measured and continued <= config.max_continued)
+    return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint,
+                   model_heights, accepted)
+
+
+def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration: Calibration,
+                     config: VerifyConfig, camera: Camera) -> np.ndarray:
+    """Footprint pixels the scanner could not have measured: hidden from the camera, or too steep."""
+    occluders = np.fmax(heights, model_heights)
+    hidden = camera.hidden(model_heights, occluders, calibration, margin_mm=config.agree_mm)
+    normals = grid_normals(model_heights, calibration)
+    steep = normals[..., 2] < np.cos(np.radians(config.steep_deg))
+    return hidden | (steep & np.isfinite(model_heights))
+
+
+def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
+                      config: VerifyConfig) -> float:
+    """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height."""
+    if not footprint.any():
+        return 0.0
+    ring = ndimage.binary_dilation(footprint, iterations=config.ring_px) & ~footprint & np.isfinite(heights)
+    if not ring.any():
+        return 0.0
+    _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
+    edge = model_heights[r, c]
+    return float((np.abs(heights[ring] - edge[ring]) <= config.agree_mm).mean())

@@ -1,0 +1,114 @@
+"""Where the IVC-3D's camera sits, read off the shadows in a scan.
+
+A laser-triangulation camera looks at the laser line from one side, under the
+triangulation angle: tall parts hide the line behind them, which leaves runs of
+missing data on the side of each part away from the camera, as long as the part's
+height times the tangent of the angle. Along image columns (y, the motion), every
+run of missing pixels between two measured ones is such a shadow when its far end is
+clearly higher than its near end; the side of the higher end tells the camera's side,
+and run length over height step the angle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration import Calibration
+
+# Which run length, among the shadows on the camera's side, stands for the angle (see `estimate_camera`).
+SHADOW_PERCENTILE = 50
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The triangulation geometry: angle between laser and line of sight, and the camera's side.
+
+    Attributes
+    ----------
+    triangulation_angle_deg : float
+    side : int
+        +1: the camera sits toward +y of the laser sheet; -1: toward -y.
+    """
+
+    triangulation_angle_deg: float = 30.0
+    side: int = 1
+
+    @property
+    def direction(self) -> np.ndarray:
+        """Unit vector from a surface point toward the camera (orthographic)."""
+        a = math.radians(self.triangulation_angle_deg)
+        return np.array([0.0, self.side * math.sin(a), math.cos(a)])
+
+    def hidden(self, heights: np.ndarray, occluders: np.ndarray, calibration: Calibration,
+               margin_mm: float = 0.0) -> np.ndarray:
+        """Pixels of `heights` whose line of sight to the camera passes under the `occluders` height field.
+
+        Parameters
+        ----------
+        heights : (H, W) ndarray
+            Surface to test (NaN: nothing to test).
+        occluders : (H, W) ndarray
+            Surface that can block the view (NaN: nothing there).
+        calibration : Calibration
+        margin_mm : float
+            An occluder must stand this much above the line of sight to block it.
+
+        Returns
+        -------
+        (H, W) bool ndarray
+        """
+        rise = calibration.y_pitch_mm / math.tan(math.radians(self.triangulation_angle_deg))  # mm per row
+        field = np.where(np.isfinite(occluders), occluders, -np.inf)
+        z = np.where(np.isfinite(heights), heights, np.inf)
+        reach = np.nanmax(occluders) - np.nanmin(heights) if np.isfinite(heights).any() else 0.0
+        steps = int(min(heights.shape[0], max(0.0, math.ceil(reach / rise)) if np.isfinite(reach) else 0))
+        hidden = np.zeros(heights.shape, bool)
+        for k in range(1, steps + 1):
+            shifted = np.full(field.shape, -np.inf)
+            if self.side > 0:   # the camera is toward +y: look at rows below (larger r)
+                shifted[:-k] = field[k:]
+            else:
+                shifted[k:] = field[:-k]
+            hidden |= shifted > z + k * rise + margin_mm
+        return hidden & np.isfinite(heights)
+
+
+def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: float = 3.0,
+                    min_run_px: int = 2) -> Camera | None:
+    """The camera geometry that best explains the shadows of a scan, or None if it shows too few.
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Heights in mm, NaN for missing.
+    calibration : Calibration
+    min_step_mm : float
+        Runs whose two ends differ by less than this are not shadows of a part.
+    min_run_px : int
+        Shorter runs are dropouts, not shadows.
+    """
+    rises, sides = [], []
+    valid = np.isfinite(heights)
+    for c in range(heights.shape[1]):
+        column, ok = heights[:, c], valid[:, c]
+        edges = np.flatnonzero(np.diff(ok.astype(np.int8)))
+        # runs of missing pixels bounded by measured ones on both ends
+        for start, stop in zip(edges[:-1], edges[1:]):
+            if ok[start] and not ok[start + 1] and ok[stop + 1]:
+                length = stop - start
+                before, after = column[start], column[stop + 1]
+                step = after - before
+                if length >= min_run_px and abs(step) >= min_step_mm:
+                    sides.append(1 if step > 0 else -1)
+                    rises.append(length * calibration.y_pitch_mm / abs(step))
+    if len(sides) < 10:
+        return None
+    sides, rises = np.array(sides), np.array(rises)
+    side = 1 if (sides > 0).sum() >= (sides < 0).sum() else -1
+    # A run can end on a lower part (shorter) or take in the part's own steep wall (longer):
+    # the median of the runs on the camera's side stands for the angle.
+    tangent = float(np.percentile(rises[sides == side], SHADOW_PERCENTILE))
+    return Camera(math.degrees(math.atan(tangent)), side)
