@@ -70,11 +70,13 @@ def test_round_trip_keeps_every_array_and_its_dtype(small_db, saved):
 def test_round_trip_keeps_header_calibration_and_shape(small_db, saved):
     loaded = TemplateDatabase.load(saved)
     assert loaded.header == small_db.header
-    assert set(loaded.header) == {"part", "mesh_sha256", "sampling", "symmetry", "occlusion", "margin_px"}
+    assert set(loaded.header) == {"part", "mesh_sha256", "sampling", "symmetry", "mesh_symmetry", "occlusion",
+                                  "margin_px"}
     assert loaded.calibration == small_db.calibration == Calibration()
     assert len(loaded) == len(small_db) == 72
     assert loaded.template_shape == small_db.template_shape
     assert loaded.symmetry.continuous
+    assert loaded.mesh_symmetry.order == 6   # the hex head: what the sampling took as round
     assert loaded.source == str(saved)
     assert loaded.part_diameter_mm == pytest.approx(bundled_bolt().diameter_mm)
 
