@@ -146,24 +146,6 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
     click.echo(f"wrote {out}")
 
 
-@main.command()
-@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="demo-output", show_default=True,
-              help="Folder for the demo's scan, ground truth and pictures.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the simulated pile.")
-def demo(out_dir, seed):
-    """Run the main job on embedded defaults: a simulated 15-bolt pile with the bundled bolt."""
-    from scanner.scene import SceneConfig, simulate_piles
-    from scanner.show import save_height_picture
-
-    out = Path(out_dir)
-    scene = next(simulate_piles(1, seed, SceneConfig(), prefix="demo"))
-    png = scene.write(out)
-    picture = save_height_picture(scene.scan.heights, scene.scan.calibration, out / "demo.view.png",
-                                  _truth_outlines(scene.truth, scene.scan.calibration, None),
-                                  title=f"simulated pile of {len(scene.poses)} M8x16 bolts, seed {seed}")
-    click.echo(f"scan {png}, ground truth {png.with_suffix('').with_suffix('.gt.json')}, picture {picture}")
-
-
 # --------------------------------------------------------------------------- database
 @main.command("build-db")
 @click.argument("model", required=False, type=click.Path(dir_okay=False))
@@ -261,6 +243,88 @@ def _parse_symmetry(text: str, axis_text: str, declared):
     if text.isdigit() and int(text) >= 1:
         return Symmetry(axis, int(text))
     raise UserError(f"--symmetry must be auto, none, axial or a fold number n >= 1, got {text!r}")
+
+
+# --------------------------------------------------------------------------- registration
+@main.command()
+@click.argument("scans", nargs=-1, required=True, type=click.Path())
+@click.option("--db", "db_path", required=True, type=click.Path(dir_okay=False), help="Database built by build-db.")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="One calibration JSON for all scans (default: NAME.json beside each scan).")
+@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False),
+              help="Results, one JSON line per scan (written as each scan finishes).")
+@click.option("--overlay", "overlay_dir", type=click.Path(file_okay=False),
+              help="Folder for a picture of each scan's segmentation and posed model.")
+@click.option("--picks", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Picks to return per scan at most (more costs time).")
+@click.option("--roi", default=None, help="Region of interest x0,y0,x1,y1 in mm (default: the whole scan).")
+@click.option("--camera-angle", type=click.FloatRange(min=0, max=90, min_open=True, max_open=True),
+              help="Triangulation angle in degrees (default: read off each scan's shadows).")
+@click.option("--camera-side", type=click.Choice(["+y", "-y"]), help="Camera side, with --camera-angle.")
+def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camera_angle, camera_side):
+    """Find the best part to pick in each scan (files or folders) and write one JSON line per scan.
+
+    Exits with status 1 if any scan failed (its line says why), 0 otherwise.
+    """
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from database.store import TemplateDatabase
+    from registration.batch import locate_batch, scan_paths
+    from registration.locate import LocateConfig, Locator
+    from scanner.shadows import Camera
+
+    database = TemplateDatabase.load(db_path)
+    paths = scan_paths(scans)
+    if not paths:
+        raise UserError(f"no scans found in {' '.join(scans)}")
+    config = replace(LocateConfig.for_database(database), max_picks=picks, roi_mm=_parse_roi(roi))
+    if camera_angle is not None or camera_side is not None:
+        if camera_angle is None or camera_side is None:
+            raise UserError("--camera-angle and --camera-side go together")
+        config = replace(config, camera=Camera(camera_angle, 1 if camera_side == "+y" else -1))
+    locator = Locator(database, config)
+    with tqdm(total=len(paths), desc="locate", unit="scan") as bar:
+        def progress(record: dict) -> None:
+            bar.set_postfix_str(f"{Path(record['scan']).name}: {record['status']}")
+            bar.update(1)
+        summary = locate_batch(paths, locator, out, load_calibration(calibration_path), overlay_dir, progress)
+    click.echo(f"wrote {out}: {summary.ok} with a pick, {summary.no_candidate} with nothing to pick, "
+               f"{summary.error} failed")
+    if summary.error:
+        sys.exit(EXIT_FAILURES)
+
+
+@main.command()
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="demo-output", show_default=True,
+              help="Folder for the demo's scan, ground truth, overlay and result.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the simulated pile.")
+def demo(out_dir, seed):
+    """The main job on embedded defaults: simulate 15 bolts, build (or reuse) the database, locate the pick."""
+    from tqdm import tqdm
+
+    from registration.demo import run_demo
+
+    with tqdm(desc="database", unit="template", leave=False) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done)
+        report = run_demo(out_dir, seed, progress=progress)
+    for line in report.lines():
+        click.echo(line)
+
+
+def _parse_roi(text: str | None):
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not (values[0] < values[2] and values[1] < values[3]):
+        raise UserError(f"--roi must be x0,y0,x1,y1 in mm with x0 < x1 and y0 < y1, got {text!r}")
+    return values
 
 
 def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):

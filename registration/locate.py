@@ -10,15 +10,15 @@ threshold derives from the part and the calibration in `LocateConfig.for_databas
 
 from __future__ import annotations
 
-import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 
 from database.store import TemplateDatabase
-from scanner.scan import Scan, ScanError, organized_points
+from scanner.scan import Scan, ScanError, organized_points, pixel_coordinates
 from scanner.shadows import Camera, estimate_camera
 from scanner.spikes import SpikeConfig, remove_spikes
 
@@ -104,12 +104,42 @@ class LocateResult:
         Every part segmented, picked or not.
     rejected : list of PoseEstimate
         Best hypotheses of candidates that failed the depth check.
+    camera : Camera or None
+        The triangulation geometry used for the depth check.
     """
 
-    picks: list[PoseEstimate]
-    timing_ms: dict
+    picks: list[PoseEstimate] = field(default_factory=list)
+    timing_ms: dict = field(default_factory=dict)
     candidates: list[Candidate] = field(default_factory=list)
     rejected: list[PoseEstimate] = field(default_factory=list)
+    camera: Camera | None = None
+
+
+@dataclass
+class ScanState:
+    """One scan on its way through the pipeline.
+
+    Attributes
+    ----------
+    heights : (H, W) ndarray
+        Heights with spikes and small blobs removed.
+    calibration : Calibration
+    source : str
+    camera : Camera or None
+    exclude : (H, W) bool ndarray
+        Pixels no part is looked for in: outside the region of interest, oversized
+        tops (rim, floor), and parts already dealt with.
+    """
+
+    heights: np.ndarray
+    calibration: object
+    source: str
+    camera: Camera | None
+    exclude: np.ndarray
+
+    def set_aside(self, mask: np.ndarray, margin_px: int) -> None:
+        """Leave `mask` (and `margin_px` around it) out of the search for further parts."""
+        self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
 
 
 class Locator:
@@ -135,64 +165,66 @@ class Locator:
 
     def locate(self, scan: Scan) -> LocateResult:
         """Find the parts to pick in `scan`, best first (see the module's description)."""
-        clock = _Clock()
-        self.database.check_calibration(scan.calibration, scan.source)
-        if not scan.valid.any():
-            raise ScanError(f"{scan.source}: the scan has no valid pixels")
-        config, calibration = self.config, scan.calibration
-
-        cleaned = remove_spikes(scan.heights, calibration.z_scale_mm, config.spikes).heights
-        camera = config.camera or estimate_camera(cleaned, calibration)
-        exclude = self.region_outside(scan) | oversized_tops(cleaned, calibration, config.segment,
-                                                             config.spikes.max_spike_px, calibration.z_scale_mm)
-        clock.lap("segment")
-        result = LocateResult([], {})
-        for _ in range(config.max_candidates):
-            with clock.counting("segment"):
-                candidate = segment_topmost(cleaned, calibration, config.segment, exclude, config.spikes.max_spike_px)
+        timer = StageTimer()
+        result = LocateResult()
+        with timer("segment"):
+            state = self.prepare(scan)
+        result.camera = state.camera
+        for _ in range(self.config.max_candidates):
+            with timer("segment"):
+                candidate = segment_topmost(state.heights, state.calibration, self.config.segment, state.exclude,
+                                            self.config.spikes.max_spike_px)
             if candidate is None:
                 break
             result.candidates.append(candidate)
-            with clock.counting("ncc"):
-                hypotheses = self.rough(cleaned, exclude, candidate, scan)
-            with clock.counting("icp"):
-                estimate, accepted = self.best_refined(cleaned, exclude, candidate, hypotheses, scan, camera)
+            with timer("ncc"):
+                hypotheses = self.rough(state, candidate)
+            with timer("icp"):
+                estimate, accepted = self.refine_and_verify(state, candidate, hypotheses)
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
-            taken = candidate.mask if estimate is None else candidate.mask | estimate.footprint
-            exclude = exclude | ndimage.binary_dilation(taken, iterations=config.source_margin_px)
-            if len(result.picks) >= config.max_picks:
+            state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
+                            self.config.source_margin_px)
+            if len(result.picks) >= self.config.max_picks:
                 break
         result.picks.sort(key=lambda p: -p.confidence)
-        result.timing_ms = clock.totals()
+        result.timing_ms = timer.totals()
         return result
 
     # -- the stages ------------------------------------------------------------------
+    def prepare(self, scan: Scan) -> ScanState:
+        """Check the scan against the database, remove spikes, read the camera off the shadows, set the rim aside."""
+        self.database.check_calibration(scan.calibration, scan.source)
+        if not scan.valid.any():
+            raise ScanError(f"{scan.source}: the scan has no valid pixels")
+        calibration = scan.calibration
+        heights = remove_spikes(scan.heights, calibration.z_scale_mm, self.config.spikes).heights
+        camera = self.config.camera or estimate_camera(heights, calibration)
+        exclude = self.region_outside(scan) | oversized_tops(heights, calibration, self.config.segment,
+                                                             self.config.spikes.max_spike_px, calibration.z_scale_mm)
+        return ScanState(heights, calibration, scan.source, camera, exclude)
+
     def region_outside(self, scan: Scan) -> np.ndarray:
         """Pixels outside the region of interest."""
         outside = np.zeros(scan.shape, bool)
         if self.config.roi_mm is None:
             return outside
         x0, y0, x1, y1 = self.config.roi_mm
-        cal = scan.calibration
-        cols = np.arange(scan.shape[1]) * cal.x_pitch_mm
-        rows = np.arange(scan.shape[0]) * cal.y_pitch_mm
-        inside = ((rows >= y0) & (rows <= y1))[:, None] & ((cols >= x0) & (cols <= x1))[None, :]
-        return ~inside
+        x, y = pixel_coordinates(scan.shape, scan.calibration)
+        return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
-    def rough(self, heights: np.ndarray, exclude: np.ndarray, candidate: Candidate, scan: Scan) -> list[Hypothesis]:
+    def rough(self, state: ScanState, candidate: Candidate) -> list[Hypothesis]:
         """NCC rough poses around the candidate."""
-        searchable = np.isfinite(heights) & ~exclude
-        return rough_poses(heights, searchable, candidate.mask, self.index, scan.calibration,
+        searchable = np.isfinite(state.heights) & ~state.exclude
+        return rough_poses(state.heights, searchable, candidate.mask, self.index, state.calibration,
                            self.config.rough, distance=self.rotation_distance)
 
-    def best_refined(self, heights: np.ndarray, exclude: np.ndarray, candidate: Candidate,
-                     hypotheses: list[Hypothesis], scan: Scan,
-                     camera: Camera | None) -> tuple[PoseEstimate | None, bool]:
-        """Refine every hypothesis and keep the one the scan agrees with best."""
+    def refine_and_verify(self, state: ScanState, candidate: Candidate,
+                          hypotheses: list[Hypothesis]) -> tuple[PoseEstimate | None, bool]:
+        """Refine the hypotheses by ICP and keep the one the scan agrees with best."""
         best, best_key = None, None
         for hypothesis in hypotheses:
-            points = self.source_points(heights, exclude, hypothesis.pose, scan)
+            points = self.source_points(state, hypothesis.pose)
             if len(points) < 6:
                 continue
             start = hypothesis.pose
@@ -200,7 +232,8 @@ class Locator:
                 start = best_spin(points, start, self.surface, self.symmetry.axis, self.spin_period_deg,
                                   self.config.refine.spin_step_deg, self.config.refine.correspondence_mm[0])
             refined = refine_pose(points, start, self.surface, self.config.refine)
-            verdict = verify_pose(heights, self.model, refined.pose, scan.calibration, self.config.verify, camera)
+            verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
+                                  state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, candidate.mask, verdict.footprint)
@@ -211,20 +244,43 @@ class Locator:
                 break  # the scan agrees with it so well that no other hypothesis can do better
         return best, bool(best_key and best_key[0])
 
-    def source_points(self, heights: np.ndarray, exclude: np.ndarray, pose: np.ndarray, scan: Scan) -> np.ndarray:
+    def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """Scan points near the model at `pose`: within its dilated footprint and close to its surface."""
-        model = self.model.heights(pose, scan.calibration)
+        window = self.model.window(pose, state.calibration)
+        model = self.model.heights(pose, state.calibration)[window]
         footprint = np.isfinite(model)
         if not footprint.any():
             return np.zeros((0, 3))
+        heights = state.heights[window]
         near = ndimage.binary_dilation(footprint, iterations=self.config.source_margin_px)
         _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
-        reference = model[r, c]
-        close = near & np.isfinite(heights) & ~exclude & (np.abs(heights - reference) <= self.config.source_depth_mm)
-        return organized_points(heights, scan.calibration)[close]
+        close = (near & np.isfinite(heights) & ~state.exclude[window]
+                 & (np.abs(heights - model[r, c]) <= self.config.source_depth_mm))
+        return organized_points(state.heights, state.calibration)[window][close]
 
     def rotation_distance(self, a: np.ndarray, b: np.ndarray) -> float:
         return rotation_error_deg(a, b, self.symmetry)
+
+
+class StageTimer:
+    """Wall-clock milliseconds per pipeline stage: ``with timer("ncc"): ...``."""
+
+    def __init__(self):
+        self.start = time.perf_counter()
+        self.spent = {"segment": 0.0, "ncc": 0.0, "icp": 0.0}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        began = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.spent[stage] = self.spent.get(stage, 0.0) + (time.perf_counter() - began) * 1e3
+
+    def totals(self) -> dict:
+        totals = {stage: round(ms, 2) for stage, ms in self.spent.items()}
+        totals["total"] = round((time.perf_counter() - self.start) * 1e3, 2)
+        return totals
 
 
 def skipped_turn_deg(sampled, mesh) -> float:
@@ -267,33 +323,3 @@ def _locator(database: TemplateDatabase, config: LocateConfig | None) -> Locator
         _LOCATORS.clear()
         _LOCATORS[key] = Locator(database, config)
     return _LOCATORS[key]
-
-
-class _Clock:
-    """Wall-clock time per stage, in milliseconds."""
-
-    def __init__(self):
-        self.start = self.last = time.perf_counter()
-        self.spent: dict[str, float] = {"segment": 0.0, "ncc": 0.0, "icp": 0.0}
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.spent[stage] = self.spent.get(stage, 0.0) + (now - self.last) * 1e3
-        self.last = now
-
-    def counting(self, stage: str):
-        clock = self
-
-        class _Span:
-            def __enter__(self):
-                clock.last = time.perf_counter()
-
-            def __exit__(self, *exc):
-                clock.lap(stage)
-
-        return _Span()
-
-    def totals(self) -> dict:
-        totals = {k: round(v, 2) for k, v in self.spent.items()}
-        totals["total"] = round((time.perf_counter() - self.start) * 1e3, 2)
-        return totals
