@@ -315,6 +315,30 @@ def demo(out_dir, seed):
         click.echo(line)
 
 
+@main.command()
+@click.argument("results", type=click.Path(dir_okay=False))
+@click.option("--gt", "gt_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder with the scenes' ground truth (NAME.gt.json).")
+@click.option("--summary", "summary_path", type=click.Path(dir_okay=False),
+              help="JSON summary to write (default: RESULTS with .summary.json).")
+@click.option("--confident", default=0.8, show_default=True, type=click.FloatRange(0, 1),
+              help="A pick at least this confident that is wrong counts as a false pick.")
+@click.option("--quiet", is_flag=True, help="Print the summary table only, not every scan.")
+def evaluate(results, gt_dir, summary_path, confident, quiet):
+    """Compare the picks of a results file with the ground truth of simulated scenes."""
+    from registration.evaluate import evaluate as run_evaluation
+    from registration.evaluate import format_table, write_summary
+
+    report = run_evaluation(results, gt_dir, confident=confident)
+    table = format_table(report)
+    if quiet:
+        table = table[table.rfind("\n\n") + 2:] if "\n\n" in table else table
+    click.echo(table)
+    out = Path(summary_path) if summary_path else Path(results).with_suffix(".summary.json")
+    write_summary(report, out)
+    click.echo(f"wrote {out}")
+
+
 def _parse_roi(text: str | None):
     if text is None:
         return None

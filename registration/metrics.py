@@ -28,8 +28,10 @@ CONTINUOUS_SAMPLES = 360
 
 
 def _angle_deg(rotation: np.ndarray) -> float:
-    cos = (np.trace(rotation) - 1.0) / 2.0
-    return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+    """Angle of a rotation matrix, robust to the rounding of stored poses (it is made orthonormal first)."""
+    from scipy.spatial.transform import Rotation
+
+    return math.degrees(Rotation.from_matrix(rotation).magnitude())
 
 
 def symmetry_rotations(symmetry: Symmetry | None) -> np.ndarray:
@@ -59,7 +61,9 @@ def axis_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry |
     axis = np.array([0.0, 0.0, 1.0]) if symmetry is None else np.asarray(symmetry.axis, float)
     axis = axis / np.linalg.norm(axis)
     a, b = np.asarray(estimate)[:3, :3] @ axis, np.asarray(truth)[:3, :3] @ axis
-    return math.degrees(math.acos(float(np.clip(np.dot(a, b), -1.0, 1.0))))
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)  # stored poses are rounded
+    # atan2 of sine and cosine keeps its precision near 0 and 180 degrees, where acos loses it
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
 
 
 def translation_error_mm(estimate: np.ndarray, truth: np.ndarray) -> float:
@@ -86,6 +90,7 @@ def add_s(estimate: np.ndarray, truth: np.ndarray, points: np.ndarray) -> float:
 def mssd(estimate: np.ndarray, truth: np.ndarray, points: np.ndarray, symmetry: Symmetry | None = None) -> float:
     """Maximum symmetry-aware surface distance (BOP): min over symmetries S of max_x |P_est x - P_true S x|."""
     moved = transform(points, estimate)
+    truth = np.asarray(truth, dtype=float)
     best = np.inf
     for s in symmetry_rotations(symmetry):
         equivalent = truth.copy()

@@ -22,6 +22,7 @@ The search is coarse to fine, and only where the candidate can be:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,8 @@ from scipy import ndimage
 from database.store import TemplateDatabase
 from scanner.calibration import Calibration
 
+# A pooled block is valid when at least 1/MIN_BLOCK_SHARE of its pixels are.
+MIN_BLOCK_SHARE = 4
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
@@ -177,20 +180,26 @@ def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int]
 
 
 def pool(stack: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """Average `factor` x `factor` blocks of valid pixels; a block is valid if most of it is.
+    """Pool `factor` x `factor` blocks of valid pixels into their median.
 
     Works on the last two axes; rows and columns beyond a whole block are dropped.
+    The median keeps a block on the surface that most of it shows where a mean would
+    float between a part's top and the floor under its outline. A block is valid if at
+    least a quarter of it is, so that a strip two pixels wide still shows at a pooling of four.
     """
     if factor == 1:
         return stack, mask
     *lead, h, w = stack.shape
     hh, ww = h // factor * factor, w // factor * factor
-    s = np.where(mask, stack, 0.0)[..., :hh, :ww].reshape(*lead, hh // factor, factor, ww // factor, factor)
-    m = mask[..., :hh, :ww].reshape(*lead, hh // factor, factor, ww // factor, factor)
-    count = m.sum(axis=(-1, -3))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = s.sum(axis=(-1, -3)) / count
-    return np.where(count > 0, mean, 0.0), count * 2 > factor * factor
+    shape = (*lead, hh // factor, factor, ww // factor, factor)
+    blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(shape)
+    blocks = np.moveaxis(blocks, -3, -2).reshape(*lead, hh // factor, ww // factor, factor * factor)
+    count = np.isfinite(blocks).sum(axis=-1)
+    with warnings.catch_warnings():  # all-NaN blocks: invalid anyway
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanmedian(blocks, axis=-1)
+    valid = count * MIN_BLOCK_SHARE >= factor * factor
+    return np.where(valid, median, 0.0), valid
 
 
 @dataclass

@@ -39,12 +39,15 @@ class SpikeConfig:
     min_blob_px : int
         Surface patches with fewer pixels than this, cut off from the rest by
         missing data or height jumps, are removed as noise.
+    max_rounds : int
+        Rounds of lowering the plane and removing the spikes above it.
     """
 
     max_spike_px: int = 100
     step_mm: float | None = None
     min_jump_mm: float = 3.0
     min_blob_px: int = 20
+    max_rounds: int = 10
 
 
 @dataclass(frozen=True)
@@ -158,6 +161,10 @@ def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float,
 def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeConfig | None = None) -> SpikeResult:
     """The thesis's spike removal, followed by removal of small isolated blobs.
 
+    Several spikes together may hold more than N pixels, so that the plane first
+    comes to rest on one of them: the spikes found above it are removed and the plane
+    is lowered again, until no spike stands above it.
+
     Parameters
     ----------
     heights : (H, W) ndarray
@@ -172,12 +179,19 @@ def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeCo
     """
     config = config or SpikeConfig()
     step = config.step_mm or z_scale_mm
-    plane = lower_virtual_plane(heights, config.max_spike_px, step)
-    # One labelling serves both: spikes are patches of their own, so removing them leaves the others as they are.
+    # One labelling serves every round: spikes are patches of their own, so removing some leaves the others as they are.
     labels = continuous_components(heights, config.min_jump_mm)
-    spikes = find_spikes(heights, plane, config.min_jump_mm, config.max_spike_px, labels)
-    cleaned = np.where(spikes, np.nan, heights)
-    if spikes.any():  # the top may have rested on a spike's flank: lower the plane again without them
+    cleaned = heights.copy()
+    spikes = np.zeros(heights.shape, bool)
+    plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
+    for _ in range(config.max_rounds):
+        found = find_spikes(cleaned, plane, config.min_jump_mm, config.max_spike_px, labels) & ~spikes
+        if not found.any():
+            break
+        spikes |= found
+        cleaned[found] = np.nan
+        if not np.isfinite(cleaned).any():
+            break
         plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
     blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm, labels) & ~spikes
     cleaned[blobs] = np.nan

@@ -82,3 +82,17 @@ def test_config_n_is_used():
 def test_all_missing_is_refused():
     with pytest.raises(ValueError, match="no valid pixels"):
         lower_virtual_plane(np.full((5, 5), np.nan))
+
+
+def test_spikes_holding_more_than_n_pixels_together_are_all_found(rng):
+    heights = heap(rng)
+    blobs = [(slice(5, 13), slice(5, 13)), (slice(100, 108), slice(100, 108)), (slice(5, 12), slice(100, 107))]
+    spiked = heights.copy()
+    for k, blob in enumerate(blobs):  # 64 + 64 + 49 px: more than N = 100 together, each under it
+        spiked[blob] = 60.0 + 2 * k + rng.normal(0, 0.5, spiked[blob].shape)
+    result = remove_spikes(spiked)
+    expected = np.zeros(heights.shape, bool)
+    for blob in blobs:
+        expected[blob] = True
+    np.testing.assert_array_equal(result.spikes, expected)
+    assert result.top_mm == pytest.approx(lower_virtual_plane(heights, 100, 0.01))
