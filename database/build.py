@@ -16,6 +16,7 @@ from scanner.parts import Symmetry
 
 from .mesh import mesh_sha256
 from .render import Occlusion, TemplateGrid, render_templates
+from .revolve import surface_of_revolution
 from .sampling import detect_symmetry, grid_rotations, so3_rotations
 from .store import TemplateDatabase
 
@@ -80,7 +81,8 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     grid = TemplateGrid.for_part(float(np.linalg.norm(mesh.vertices, axis=1).max()), calibration, config.margin_px)
     log.info("rendering %d templates of %s (%s, %g deg) on a %d x %d grid", len(rotations), part_name, sampling,
              config.step_deg, *grid.shape)
-    templates = render_templates(mesh, rotations, grid, config.occlusion, progress)
+    shape, template_mesh = template_surface(mesh, symmetry, mesh_symmetry)
+    templates = render_templates(shape, rotations, grid, config.occlusion, progress)
     header = {
         "part": part_name,
         "mesh_sha256": mesh_sha256(mesh),
@@ -92,11 +94,24 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
             "triangulation_angle_deg": config.occlusion.triangulation_angle_deg,
             "camera_side": config.occlusion.camera_side},
         "margin_px": config.margin_px,
+        "template_mesh": template_mesh,
     }
     origin_px = np.tile(np.array(grid.centre_px, dtype=float), (len(rotations), 1))
     return TemplateDatabase(rotations, templates.depth, templates.mask, origin_px, templates.origin_z,
                             np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64),
                             calibration, header)
+
+
+def template_surface(mesh, symmetry: Symmetry, mesh_symmetry: Symmetry):
+    """The surface templates are rendered from, and its name.
+
+    A sampling that takes the part as round about an axis it is not quite round about
+    renders the part's surface of revolution (`database.revolve`): every template then
+    holds for every turn about the axis, as the sampling assumes. Otherwise the part itself.
+    """
+    if symmetry.continuous and not mesh_symmetry.continuous:
+        return surface_of_revolution(mesh, symmetry.axis), "surface of revolution"
+    return mesh, "part"
 
 
 def choose_sampling(sampling: str, symmetry: Symmetry) -> str:

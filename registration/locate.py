@@ -197,11 +197,16 @@ class Locator:
         self.database.check_calibration(scan.calibration, scan.source)
         if not scan.valid.any():
             raise ScanError(f"{scan.source}: the scan has no valid pixels")
-        calibration = scan.calibration
-        heights = remove_spikes(scan.heights, calibration.z_scale_mm, self.config.spikes).heights
-        camera = self.config.camera or estimate_camera(heights, calibration)
+        calibration, spikes = scan.calibration, self.config.spikes
+        heights = remove_spikes(scan.heights, calibration.z_scale_mm, spikes).heights
         exclude = self.region_outside(scan) | oversized_tops(heights, calibration, self.config.segment,
-                                                             self.config.spikes.max_spike_px, calibration.z_scale_mm)
+                                                             spikes.max_spike_px, calibration.z_scale_mm)
+        rest = np.where(exclude, np.nan, heights)
+        if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:
+            # a rim above the parts held the virtual plane up: look for the spikes below it too
+            below = remove_spikes(rest, calibration.z_scale_mm, spikes)
+            heights = np.where(below.spikes | below.blobs, np.nan, heights)
+        camera = self.config.camera or estimate_camera(heights, calibration)
         return ScanState(heights, calibration, scan.source, camera, exclude)
 
     def region_outside(self, scan: Scan) -> np.ndarray:
@@ -214,10 +219,22 @@ class Locator:
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
     def rough(self, state: ScanState, candidate: Candidate) -> list[Hypothesis]:
-        """NCC rough poses around the candidate."""
+        """NCC rough poses of the candidate, and of its alternative grouping (best of each in turn)."""
         searchable = np.isfinite(state.heights) & ~state.exclude
-        return rough_poses(state.heights, searchable, candidate.mask, self.index, state.calibration,
-                           self.config.rough, distance=self.rotation_distance)
+        groupings = [candidate.mask] + ([candidate.alternative] if candidate.alternative is not None else [])
+        found = [rough_poses(state.heights, searchable, mask, self.index, state.calibration, self.config.rough,
+                             distance=self.rotation_distance) for mask in groupings]
+        merged = [h for rank in zip(*found) for h in rank] if len(found) > 1 else found[0]
+        if len(found) > 1:  # what the shorter list lacks
+            longest = max(found, key=len)
+            merged += longest[min(len(f) for f in found):]
+        distinct: list[Hypothesis] = []
+        for hypothesis in merged:
+            if not any(self.rotation_distance(hypothesis.pose, other.pose) < self.config.rough.distinct_deg
+                       and np.linalg.norm(hypothesis.pose[:3, 3] - other.pose[:3, 3]) < self.config.source_depth_mm
+                       for other in distinct):
+                distinct.append(hypothesis)
+        return distinct
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate,
                           hypotheses: list[Hypothesis]) -> tuple[PoseEstimate | None, bool]:
@@ -232,6 +249,10 @@ class Locator:
                 start = best_spin(points, start, self.surface, self.symmetry.axis, self.spin_period_deg,
                                   self.config.refine.spin_step_deg, self.config.refine.correspondence_mm[0])
             refined = refine_pose(points, start, self.surface, self.config.refine)
+            if self.spin_period_deg:  # once refined, the turn about the axis shows more clearly
+                refined.pose = best_spin(points, refined.pose, self.surface, self.symmetry.axis,
+                                         self.spin_period_deg, self.config.refine.spin_step_deg,
+                                         self.config.refine.correspondence_mm[-1])
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
                                   state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,

@@ -51,7 +51,7 @@ class RefineConfig:
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
     iterations: int = 30
     kernel_mm: float = 0.5
-    facing_deg: float = 88.0
+    facing_deg: float = 80.0
     observed_ratio: float = 0.02
     max_shift_mm: float = 4.0
     max_turn_deg: float = 15.0
@@ -131,9 +131,10 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
         target_index = surface.facing(rotation, config.facing_deg)
         target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
         target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
+        kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
         result = reg.registration_icp(
             source, target, distance, estimate,
-            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=config.kernel_mm)),
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
             reg.ICPConvergenceCriteria(max_iteration=config.iterations))
         estimate = np.asarray(result.transformation)
     pose = np.linalg.inv(estimate)

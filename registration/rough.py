@@ -31,8 +31,9 @@ from scipy import ndimage
 from database.store import TemplateDatabase
 from scanner.calibration import Calibration
 
-# A pooled block is valid when at least 1/MIN_BLOCK_SHARE of its pixels are.
-MIN_BLOCK_SHARE = 4
+# Share of a pooled template block that must lie inside the template's inner mask, or outline.
+INNER_BLOCK_SHARE = 0.75
+OUTLINE_BLOCK_SHARE = 0.5
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
@@ -56,6 +57,8 @@ class RoughConfig:
         Fraction of a template's footprint the scan must show for a score to count.
     distinct_deg : float
         Hypotheses whose rotations lie closer than this (up to symmetry) are one.
+    robust_mm : float
+        At full resolution a pixel's height residual counts at most this much.
     """
 
     coarse_factor: int = 4
@@ -64,6 +67,7 @@ class RoughConfig:
     top_k: int = 6
     min_coverage: float = 0.4
     distinct_deg: float = 10.0
+    robust_mm: float = 2.0
 
 
 @dataclass
@@ -89,27 +93,50 @@ class Hypothesis:
 
 @dataclass(frozen=True)
 class TemplateStack:
-    """Templates flattened and stacked for `masked_ncc`: [mask; depth; depth^2] and [mask; depth].
+    """Templates flattened and stacked for `masked_ncc` and `placement_error`.
+
+    Heights are compared over each template's inner mask, its outline eroded by a
+    pixel or so: at a part's outline the height drops by centimetres from one pixel to
+    the next, so that a template off by a fraction of a pixel (or one of the turns the
+    sampling skipped) would be judged by a few outline pixels alone. The outline
+    itself counts in the overlap with the candidate, over the full mask.
 
     Attributes
     ----------
     weights : (3, K, P) float32 ndarray
+        [inner mask; depth; depth^2], the depth zero off the inner mask.
     values : (2, K, P) float32 ndarray
+        [inner mask; depth].
+    outline : (K, P) float32 ndarray
+        The full masks.
     area : (K,) ndarray
-        Pixels of each template's mask.
+        Pixels of each full mask.
     """
 
     weights: np.ndarray
     values: np.ndarray
+    outline: np.ndarray
     area: np.ndarray
 
     @classmethod
-    def of(cls, depth: np.ndarray, mask: np.ndarray) -> "TemplateStack":
-        """Stack (K, ...) templates and masks."""
+    def of(cls, depth: np.ndarray, mask: np.ndarray, inner: np.ndarray | None = None) -> "TemplateStack":
+        """Stack (K, ...) templates, their masks and (optionally) their inner masks."""
         k = len(depth)
-        m = mask.reshape(k, -1).astype(np.float32)
-        t = np.where(mask, depth, 0.0).reshape(k, -1).astype(np.float32)
-        return cls(np.stack([m, t, t * t]), np.stack([m, t]), m.sum(axis=1))
+        inner = mask if inner is None else inner
+        m = inner.reshape(k, -1).astype(np.float32)
+        t = np.where(inner, depth, 0.0).reshape(k, -1).astype(np.float32)
+        outline = mask.reshape(k, -1).astype(np.float32)
+        return cls(np.stack([m, t, t * t]), np.stack([m, t]), outline, outline.sum(axis=1))
+
+    @classmethod
+    def eroded(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int) -> "TemplateStack":
+        """Stack templates whose heights count only `edge_px` or more pixels inside their outline."""
+        if edge_px <= 0:
+            return cls.of(depth, mask)
+        structure = np.zeros((3, 3, 3), bool)
+        structure[1] = ndimage.generate_binary_structure(2, 1)  # erode each template on its own
+        inner = ndimage.binary_erosion(mask, structure=structure, iterations=edge_px)
+        return cls.of(depth, mask, inner)
 
     def __len__(self) -> int:
         return self.weights.shape[1]
@@ -179,13 +206,15 @@ def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int]
     return windows[rows, cols].reshape(len(corners), -1), valid_windows[rows, cols].reshape(len(corners), -1)
 
 
-def pool(stack: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
+def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Pool `factor` x `factor` blocks of valid pixels into their median.
 
     Works on the last two axes; rows and columns beyond a whole block are dropped.
     The median keeps a block on the surface that most of it shows where a mean would
     float between a part's top and the floor under its outline. A block is valid if at
-    least a quarter of it is, so that a strip two pixels wide still shows at a pooling of four.
+    least `share` of it is: a quarter for a scan, so that a strip two pixels wide still
+    shows at a pooling of four; most of it for a template's inner mask, which must not
+    grow over its outline.
     """
     if factor == 1:
         return stack, mask
@@ -198,7 +227,7 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int) -> tuple[np.ndarray, 
     with warnings.catch_warnings():  # all-NaN blocks: invalid anyway
         warnings.simplefilter("ignore", RuntimeWarning)
         median = np.nanmedian(blocks, axis=-1)
-    valid = count * MIN_BLOCK_SHARE >= factor * factor
+    valid = count >= share * factor * factor
     return np.where(valid, median, 0.0), valid
 
 
@@ -214,11 +243,15 @@ class TemplateIndex:
     factor: int
     coarse: TemplateStack
     coarse_shape: tuple[int, int]
+    edge_px: int = 1
 
     @classmethod
-    def build(cls, database: TemplateDatabase, factor: int) -> "TemplateIndex":
-        depth, mask = pool(database.depth, database.mask, factor)
-        return cls(database, factor, TemplateStack.of(depth, mask), depth.shape[1:])
+    def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1) -> "TemplateIndex":
+        full = TemplateStack.eroded(database.depth, database.mask, edge_px)
+        inner = full.weights[0].reshape(database.mask.shape) > 0
+        depth, inner_mask = pool(database.depth, inner, factor, INNER_BLOCK_SHARE)
+        _, mask = pool(database.depth, database.mask, factor, OUTLINE_BLOCK_SHARE)
+        return cls(database, factor, TemplateStack.of(depth, mask, inner_mask & mask), depth.shape[1:], edge_px)
 
 
 @dataclass
@@ -254,7 +287,7 @@ class SearchWindow:
     def patches(self, shape: tuple[int, int], corners: np.ndarray, factor: int = 1):
         """Heights, validity and candidate pixels of the patches at `corners`, pooled by `factor`."""
         heights, valid = pool(self.heights, self.valid, factor)
-        _, candidate = pool(self.candidate.astype(float), self.candidate, factor)
+        _, candidate = pool(self.candidate.astype(float), self.candidate, factor, OUTLINE_BLOCK_SHARE)
         values, valid_patches = shifted_patches(heights, valid, shape, corners)
         _, candidate_patches = shifted_patches(heights, candidate, shape, corners)
         return values, valid_patches, candidate_patches
@@ -295,7 +328,8 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
              int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
     ranked, corners = coarse_search(index, window, reach, config)
-    placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage)
+    placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
+                             config.robust_mm)
     chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
 
@@ -324,8 +358,9 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
 
 
 def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, corners: np.ndarray, reach: int,
-                min_coverage: float) -> list[tuple[int, np.ndarray]]:
-    """Step 2: the best templates at full resolution, each within `reach` px of its coarse placement.
+                min_coverage: float, edge_px: int = 1, robust_mm: float | None = None) -> list[tuple[int, np.ndarray]]:
+    """Step 2: the best templates at full resolution, each within `reach` px of its coarse placement,
+    scored with the robust depth error (`truncated_depth_error`) where `robust_mm` is given.
 
     Returns
     -------
@@ -342,8 +377,8 @@ def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, 
     values, valid = shifted_patches(window.heights, window.valid, (h, w), flat)
     _, candidate = shifted_patches(window.heights, window.candidate, (h, w), flat)
     n, s = placed.shape[:2]
-    error = placement_error(TemplateStack.of(db.depth[ranked], db.mask[ranked]), values.reshape(n, s, -1),
-                            valid.reshape(n, s, -1), candidate.reshape(n, s, -1), min_coverage)
+    error = placement_error(TemplateStack.eroded(db.depth[ranked], db.mask[ranked], edge_px), values.reshape(n, s, -1),
+                            valid.reshape(n, s, -1), candidate.reshape(n, s, -1), min_coverage, robust_mm)
     side = 2 * reach + 1
     found = []
     for i, k in enumerate(ranked):
@@ -396,20 +431,53 @@ def distinct(placements: list[tuple[int, np.ndarray]], rotations: np.ndarray, di
     return chosen
 
 
-def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
-                    min_coverage: float) -> np.ndarray:
-    """Depth error over outline overlap of every template at every placement.
+def truncated_depth_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, limit_mm: float,
+                          rounds: int = 2) -> np.ndarray:
+    """Robust depth error of each template (K, P) at its own placements (K, S, P).
 
-    ``rms / IoU``, where rms is the depth error over pixels both show and IoU is the
-    overlap of the template's footprint (where the scan has data) with the candidate;
-    infinite where less than `min_coverage` of the footprint has scan data.
-    `patches`, `valid` and `candidate` are (S, P) for shared placements or (K, S, P).
+    Like the rms of `masked_ncc`, but each pixel's residual counts at most `limit_mm`:
+    one pixel of floor under a template's corner no longer outweighs the shape of the
+    whole part. The offset between scan and template starts at the mean difference and
+    is pulled toward the bulk of the pixels by `rounds` clipped means.
 
     Returns
     -------
     (K, S) ndarray, mm
     """
-    _, overlap, rms, shared = masked_ncc(stack, patches, valid, extra=candidate)
+    weight = stack.weights[0][:, None, :] * valid
+    count = np.maximum(weight.sum(axis=-1), 1.0)
+    residual = np.where(valid, patches, 0.0) - stack.values[1][:, None, :]
+    offset = (weight * residual).sum(axis=-1) / count
+    for _ in range(rounds):
+        clipped = np.clip(residual - offset[..., None], -limit_mm, limit_mm)
+        offset += (weight * clipped).sum(axis=-1) / count
+    squared = np.minimum((residual - offset[..., None]) ** 2, limit_mm**2)
+    return np.sqrt((weight * squared).sum(axis=-1) / count)
+
+
+def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
+                    min_coverage: float, robust_mm: float | None = None) -> np.ndarray:
+    """Depth error over outline overlap of every template at every placement.
+
+    ``rms / IoU``: rms is the depth error over the pixels both show inside the
+    template's inner mask; IoU is the overlap of the template's full footprint (where
+    the scan has data) with the candidate. Infinite where less than `min_coverage` of
+    the footprint has scan data. `patches`, `valid` and `candidate` are (S, P) for
+    shared placements or (K, S, P). With `robust_mm` (placements of each template's
+    own only), the depth error is `truncated_depth_error`.
+
+    Returns
+    -------
+    (K, S) ndarray, mm
+    """
+    if robust_mm is not None and patches.ndim == 3:
+        rms = truncated_depth_error(stack, patches, valid, robust_mm)
+    else:
+        _, _, rms = masked_ncc(stack, patches, valid)
+    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
+    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
+    n_s = patches.shape[-2]
+    overlap, shared = counts[:, :n_s], counts[:, n_s:]
     union = overlap + candidate.sum(axis=-1) - shared
     iou = shared / np.maximum(union, 1.0)
     coverage = overlap / np.maximum(stack.area[:, None], 1)

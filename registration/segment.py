@@ -16,7 +16,7 @@ thesis's pixel counts (400-800 px, 30 px, 50 px) were these values for one bolt 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -119,13 +119,16 @@ class Candidate:
         Height of the true top the segmentation started from.
     window : tuple of slice
         The crop window, in scan pixels.
+    alternative : (H, W) bool ndarray or None
+        Where algorithm 1 found a label of a part's size and algorithm 2 would join
+        more fragments to it: that larger grouping, to be tried as well.
     """
 
     mask: np.ndarray
     algorithm: int
     top_mm: float
     window: tuple[slice, slice]
-    labels: list[int] = field(default_factory=list)
+    alternative: np.ndarray | None = None
 
     @property
     def area_px(self) -> int:
@@ -315,17 +318,29 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
 
     labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
     one = algorithm_one(labels, local, config)
+    fine = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
+    used = algorithm_two(fine, local, cut, calibration, config)
+    joined = np.isin(fine, used) if used else None
     if one is not None:
-        chosen, algorithm, used = labels == one, 1, [one]
+        chosen, algorithm = labels == one, 1
+        # Algorithm 1 may have taken one feature of a part (a head) for all of it: algorithm 2's
+        # grouping around it is kept as an alternative when it adds to it.
+        alternative = chosen | joined if joined is not None and (joined & ~chosen).sum() > config.fragment_area_px \
+            and (joined & chosen).any() else None
+    elif joined is not None:
+        chosen, algorithm, alternative = joined, 2, None
     else:
-        labels = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
-        used = algorithm_two(labels, local, cut, calibration, config)
-        if not used:
-            return None
-        chosen, algorithm = np.isin(labels, used), 2
-    mask = np.zeros(usable.shape, bool)
+        return None
+    return Candidate(_in_scan(chosen, local, window, usable.shape, config), algorithm, float(top), window,
+                     alternative=None if alternative is None
+                     else _in_scan(alternative, local, window, usable.shape, config))
+
+
+def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:
+    """A mask of the crop window as a mask of the whole scan, its outline reclaimed from the edges."""
+    mask = np.zeros(shape, bool)
     mask[window] = reclaim_edges(chosen, local, config.fine_edge_jump_mm)
-    return Candidate(mask, algorithm, float(top), window, used)
+    return mask
 
 
 def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration) -> float:

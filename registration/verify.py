@@ -58,7 +58,10 @@ class VerifyConfig:
     ring_px : int
         Width of the ring around the footprint where the outline is checked.
     max_continued : float
-        Most fraction of the measured ring that may carry on at the model's height.
+        Most fraction of the measured ring that may carry on at the model's height...
+    min_ring_measured : float
+        ...once at least this fraction of the ring is measured (around a standing part
+        the scanner sees little but shadow, and a few pixels say nothing).
     """
 
     agree_mm: float = 0.5
@@ -69,7 +72,8 @@ class VerifyConfig:
     edge_px: int = 1
     steep_deg: float = 65.0
     ring_px: int = 2
-    max_continued: float = 0.5
+    max_continued: float = 0.25
+    min_ring_measured: float = 0.2
 
 
 @dataclass
@@ -192,12 +196,16 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
 
 def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration: Calibration,
                      config: VerifyConfig, camera: Camera) -> np.ndarray:
-    """Footprint pixels the scanner could not have measured: hidden from the camera, or too steep."""
+    """Footprint pixels the scanner could not have measured: hidden from the camera, or seen too obliquely.
+
+    A face returns too little light when it is steep to the laser (vertical) or to the
+    camera (along its line of sight), whichever is worse.
+    """
     occluders = np.fmax(heights, model_heights)
     hidden = camera.hidden(model_heights, occluders, calibration, margin_mm=config.agree_mm)
     normals = grid_normals(model_heights, calibration)
-    steep = normals[..., 2] < np.cos(np.radians(config.steep_deg))
-    return hidden | (steep & np.isfinite(model_heights))
+    grazing = np.minimum(normals[..., 2], normals @ camera.direction) < np.cos(np.radians(config.steep_deg))
+    return hidden | (grazing & np.isfinite(model_heights))
 
 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
@@ -205,8 +213,9 @@ def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint:
     """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height."""
     if not footprint.any():
         return 0.0
-    ring = ndimage.binary_dilation(footprint, iterations=config.ring_px) & ~footprint & np.isfinite(heights)
-    if not ring.any():
+    around = ndimage.binary_dilation(footprint, iterations=config.ring_px) & ~footprint
+    ring = around & np.isfinite(heights)
+    if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0
     _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
     edge = model_heights[r, c]

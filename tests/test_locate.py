@@ -1,0 +1,169 @@
+"""The main job end to end: seeded simulated piles, picks measured against the ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from database.build import DatabaseConfig, build_database
+from database.store import DatabaseError
+from registration import Locator, locate
+from registration.match import match_pick
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig
+from scanner.pile import Bin
+from scanner.scan import Scan, ScanError
+from scanner.scene import SceneConfig, scan_pile, simulate_piles
+
+# The issue's bar for the test set: the first pick is a bolt nothing lies on, within these.
+MAX_ADD_S_MM = 1.0
+MAX_AXIS_DEG = 3.0
+MIN_FOUND = 0.95
+SMALL_BIN = Bin((50.0, 50.0), (64.0, 64.0))
+
+# 20 piles over varied settings: camera side and angle, bin rim in view, standing bolts, crowding.
+PILE_SETS = [
+    ("default", SceneConfig(parts=10, bin=SMALL_BIN), 4),
+    ("rim", SceneConfig(parts=10, bin=SMALL_BIN, bin_walls=True), 4),
+    ("camera -y 25deg", SceneConfig(parts=10, bin=SMALL_BIN,
+                                    sensor=IVC3DConfig(camera_side=-1, triangulation_angle_deg=25)), 4),
+    ("standing", SceneConfig(parts=8, bin=SMALL_BIN, standing=3), 4),
+    ("crowded", SceneConfig(parts=16, bin=Bin((50.0, 50.0), (56.0, 56.0))), 4),
+]
+
+
+@pytest.fixture(scope="session")
+def database(bolt):
+    return build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=5.0, symmetry=bolt.symmetry),
+                          part_name=bolt.name)
+
+
+@pytest.fixture(scope="session")
+def locator(database):
+    return Locator(database)
+
+
+@pytest.fixture(scope="module")
+def outcomes(bolt, locator, database):
+    """(set name, scene, result, match) for every pile of the test set."""
+    rows = []
+    for index, (name, config, count) in enumerate(PILE_SETS):
+        for scene in simulate_piles(count, seed=1000 + 100 * index, config=config, part=bolt):
+            result = locator.locate(scene.scan)
+            match = None
+            if result.picks:
+                pick = result.picks[0]
+                match = match_pick(pick.pose, pick.rough_pose, scene.truth, database.mesh_vertices, database.symmetry)
+            rows.append((name, scene, result, match))
+    return rows
+
+
+def test_the_topmost_free_bolt_is_found_in_95_percent_of_piles(outcomes):
+    found = [m is not None and m.free and m.errors["add_s_mm"] < MAX_ADD_S_MM and m.errors["axis_deg"] < MAX_AXIS_DEG
+             for _, _, _, m in outcomes]
+    misses = [(name, scene.name) for (name, scene, _, _), ok in zip(outcomes, found) if not ok]
+    assert len(outcomes) >= 20
+    assert np.mean(found) >= MIN_FOUND, f"missed: {misses}"
+
+
+def test_refinement_improves_on_the_rough_pose(outcomes):
+    matched = [m for *_, m in outcomes if m is not None]
+    rough_t = np.median([m.errors["rough_translation_mm"] for m in matched])
+    refined_t = np.median([m.errors["translation_mm"] for m in matched])
+    rough_a = np.median([m.errors["rough_axis_deg"] for m in matched])
+    refined_a = np.median([m.errors["axis_deg"] for m in matched])
+    assert refined_t < rough_t and refined_a < rough_a
+    better = np.mean([m.errors["add_s_mm"] < m.errors["rough_add_s_mm"] for m in matched])
+    assert better > 0.5
+    # and refined poses are precise: the strict level of the issue, 0.5 mm and 2 degrees, in the median
+    assert refined_t < 0.5 and refined_a < 2.0
+
+
+def test_no_confident_pick_is_wrong(outcomes):
+    wrong = [(name, scene.name, m.errors) for name, scene, result, m in outcomes
+             if m is not None and not (m.pickable and m.errors["add_s_mm"] < 0.1 * scene.truth["diameter_mm"])]
+    assert not wrong
+
+
+def test_standing_bolts_are_found_and_posed(bolt, locator, database):
+    """Bolts on their head and on their tip, which the thesis left out, alone on the floor."""
+    upright = np.eye(4)
+    head_down = np.diag([1.0, -1.0, -1.0, 1.0])        # turned over: the head rests on the floor
+    lowest_up = float(-bolt.mesh.vertices[:, 2].min())
+    lowest_down = float(bolt.mesh.vertices[:, 2].max())
+    floor = SMALL_BIN.floor_z_mm
+    poses = []
+    for pose, lift, xy in ((upright, lowest_up, (40.0, 45.0)), (head_down, lowest_down, (62.0, 55.0))):
+        placed = pose.copy()
+        placed[:3, 3] = (*xy, floor + lift)
+        poses.append(placed)
+    for k in range(2):  # each alone, so that it is the topmost
+        scene = scan_pile(bolt, np.array([poses[k]]), SceneConfig(bin=SMALL_BIN), rng=k)
+        picks = locator.locate(scene.scan).picks
+        assert picks, f"standing bolt {k} not found"
+        match = match_pick(picks[0].pose, picks[0].rough_pose, scene.truth, database.mesh_vertices,
+                           database.symmetry)
+        assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0, match.errors
+
+
+def test_the_bin_rim_is_not_taken_for_a_part(bolt, locator):
+    # one bolt lying in a bin whose rim towers over it
+    lying = np.eye(4)
+    lying[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    lying[:3, 3] = (50.0, 50.0, SMALL_BIN.floor_z_mm + 6.5)
+    scene = scan_pile(bolt, np.array([lying]), SceneConfig(bin=SMALL_BIN, bin_walls=True), rng=3)
+    result = locator.locate(scene.scan)
+    assert result.picks
+    assert np.linalg.norm(result.picks[0].pose[:3, 3] - lying[:3, 3]) < 0.5
+
+
+def test_an_empty_bin_gives_no_pick(bolt, locator):
+    for walls in (False, True):
+        scene = scan_pile(bolt, np.zeros((0, 4, 4)), SceneConfig(bin=SMALL_BIN, bin_walls=walls), rng=0)
+        assert locate(scene.scan, locator.database, locator.config) == []
+
+
+def test_a_scan_without_valid_pixels_is_an_error(locator):
+    scan = Scan(np.full((200, 200), np.nan), Calibration(), "empty.png")
+    with pytest.raises(ScanError, match="empty.png: the scan has no valid pixels"):
+        locator.locate(scan)
+
+
+def test_a_database_for_another_calibration_is_refused(locator):
+    other = Calibration(profile_distance_mm=0.25, number_of_profiles=400)
+    scan = Scan(np.full(other.shape, 12.0), other, "fine.png")
+    with pytest.raises(DatabaseError, match=r"y pitch of 0\.5 mm, but fine\.png has a y pitch of 0\.25 mm"):
+        locator.locate(scan)
+
+
+def test_a_scan_smaller_than_a_template_gives_no_confident_pick(locator, bolt):
+    small = Calibration(number_of_profiles=40, width_px=40)
+    heights = np.full(small.shape, 10.0)
+    heights[10:30, 15:25] = 18.0  # a block, smaller than the bolt's template
+    picks = locator.locate(Scan(heights, small, "tiny.png")).picks
+    assert picks == []
+
+
+def test_locate_keeps_its_promises_on_a_pile(outcomes):
+    name, scene, result, match = outcomes[0]
+    pick = result.picks[0]
+    assert set(result.timing_ms) == {"segment", "ncc", "icp", "total"}
+    assert result.timing_ms["total"] >= result.timing_ms["ncc"] > 0
+    assert 0.0 < pick.confidence <= 1.0 and pick.fitness > 0.5 and pick.rmse_mm < 0.5
+    np.testing.assert_allclose(pick.pose[:3, :3] @ pick.pose[:3, :3].T, np.eye(3), atol=1e-9)
+    assert pick.segmentation in (1, 2)
+    record = pick.to_dict()
+    assert set(record) >= {"pose", "rough_pose", "ncc", "fitness", "rmse_mm", "confidence", "template", "xyz_mm",
+                           "quaternion_wxyz", "kuka_abc_deg"}
+
+
+def test_config_changes_reach_the_stages(database, bolt):
+    config = replace(Locator(database).config, max_picks=3, max_candidates=6)
+    scene = next(simulate_piles(1, seed=7, config=SceneConfig(parts=12, bin=SMALL_BIN), part=bolt))
+    picks = Locator(database, config).locate(scene.scan).picks
+    assert 1 <= len(picks) <= 3
+    centres = np.array([p.pose[:3, 3] for p in picks])
+    if len(picks) > 1:  # different parts, not the same one twice
+        assert min(np.linalg.norm(a - b) for i, a in enumerate(centres) for b in centres[i + 1:]) > 5.0
