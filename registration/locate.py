@@ -44,7 +44,8 @@ class LocateConfig:
     max_candidates : int
         Parts examined per scan, from the top down.
     max_picks : int
-        Picks returned at most.
+        Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
+        does not end the search: a free part further down comes first if there is one.
     roi_mm : (x0, y0, x1, y1) or None
         Region of interest in the scanner frame; pixels outside (a bin's rim, the
         conveyor) are never parts.
@@ -80,7 +81,7 @@ class LocateConfig:
             spikes=SpikeConfig(),
             segment=SegmentConfig.for_part(diameter, database.mask.reshape(len(database), -1).sum(axis=1),
                                            calibration),
-            rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step),
+            rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
                                 # the rough pose is off by up to half a grid step and a few pixels
                                 max_shift_mm=8 * pitch, max_turn_deg=3 * step),
@@ -185,9 +186,11 @@ class Locator:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
                             self.config.source_margin_px)
-            if len(result.picks) >= self.config.max_picks:
+            if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
-        result.picks.sort(key=lambda p: -p.confidence)
+        # top down as found, but a pick that may lie under something comes after those that do not
+        result.picks.sort(key=self.doubtful)
+        del result.picks[self.config.max_picks:]
         result.timing_ms = timer.totals()
         return result
 
@@ -245,19 +248,22 @@ class Locator:
             if len(points) < 6:
                 continue
             start = hypothesis.pose
+            step = self.config.refine.spin_step_deg
             if self.spin_period_deg:
-                start = best_spin(points, start, self.surface, self.symmetry.axis, self.spin_period_deg,
-                                  self.config.refine.spin_step_deg, self.config.refine.correspondence_mm[0])
+                start = best_spin(points, start, self.surface, self.symmetry.axis,
+                                  np.arange(0.0, self.spin_period_deg, 2 * step),
+                                  self.config.refine.correspondence_mm[0])
             refined = refine_pose(points, start, self.surface, self.config.refine)
             if self.spin_period_deg:  # once refined, the turn about the axis shows more clearly
                 refined.pose = best_spin(points, refined.pose, self.surface, self.symmetry.axis,
-                                         self.spin_period_deg, self.config.refine.spin_step_deg,
+                                         np.arange(-2 * step, 2 * step + 1e-9, step / 2),
                                          self.config.refine.correspondence_mm[-1])
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
                                   state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
-                                    candidate.algorithm, refined.unobserved, candidate.mask, verdict.footprint)
+                                    candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
+                                    verdict.footprint)
             key = (verdict.accepted, verdict.confidence - verdict.violated, -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
@@ -278,6 +284,10 @@ class Locator:
         close = (near & np.isfinite(heights) & ~state.exclude[window]
                  & (np.abs(heights - model[r, c]) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
+
+    def doubtful(self, pick: PoseEstimate) -> bool:
+        """Whether something may lie on the pick: covered where seen, or shadowed by something higher."""
+        return pick.covered + pick.shadowed > self.config.verify.max_doubt
 
     def rotation_distance(self, a: np.ndarray, b: np.ndarray) -> float:
         return rotation_error_deg(a, b, self.symmetry)

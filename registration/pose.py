@@ -54,6 +54,9 @@ class PoseEstimate:
         Which of the thesis's segmentation algorithms found the part (1 or 2).
     unobserved_dof : int
         Degrees of freedom the visible surface left to the rough pose.
+    shadowed : float
+        Fraction of the footprint hidden in the shadow of something higher close by,
+        which may lie on the part unseen.
     candidate_mask : ndarray or None
         The segmented pixels, for pictures.
     """
@@ -68,6 +71,7 @@ class PoseEstimate:
     covered: float = 0.0
     segmentation: int = 1
     unobserved_dof: int = 0
+    shadowed: float = 0.0
     candidate_mask: np.ndarray | None = field(default=None, repr=False)
     footprint: np.ndarray | None = field(default=None, repr=False)
 
@@ -98,5 +102,6 @@ class PoseEstimate:
             "quaternion_wxyz": np.round(self.quaternion_wxyz, 6).tolist(),
             "kuka_abc_deg": np.round(self.kuka_abc_deg, 4).tolist(),
             "covered": round(float(self.covered), 4),
+            "shadowed": round(float(self.shadowed), 4),
             "segmentation": int(self.segmentation),
         }

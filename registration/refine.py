@@ -45,7 +45,8 @@ class RefineConfig:
         ...and turn it at most this much.
     spin_step_deg : float
         Step of the search over turns about the part's axis that the database's
-        sampling left out (see `best_spin`).
+        sampling left out (see `best_spin`): twice this over a whole period before ICP,
+        half of it within two steps after.
     """
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
@@ -188,23 +189,23 @@ def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndar
 
 
 def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, axis: np.ndarray,
-              period_deg: float, step_deg: float, tolerance_mm: float) -> np.ndarray:
+              angles_deg: np.ndarray, tolerance_mm: float) -> np.ndarray:
     """The pose turned about the part's own `axis` (model frame, through the origin) that fits the scan best.
 
     The database's orientation sampling may leave out a turn about an axis the part is
-    only nearly symmetric about (the bolt's hex head); this tries every `step_deg` over
-    one `period_deg` (60 for a hexagon) and keeps the turn whose model surface lies
-    closest to the scan points (distances truncated at `tolerance_mm`).
+    only nearly symmetric about (the bolt's hex head); this tries the turns
+    `angles_deg` and keeps the one whose model surface lies closest to the scan points
+    (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query.
     """
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    best, best_cost = pose, np.inf
-    for angle in np.arange(0.0, period_deg - 1e-9, step_deg):
-        turned = pose.copy()
-        turned[:3, :3] = pose[:3, :3] @ Rotation.from_rotvec(axis * math.radians(angle)).as_matrix()
-        inverse = np.linalg.inv(turned)
-        local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]
-        distance, _ = surface.tree.query(local, distance_upper_bound=tolerance_mm)
-        cost = float(np.mean(np.minimum(distance, tolerance_mm) ** 2))
-        if cost < best_cost:
-            best, best_cost = turned, cost
-    return best
+    turns = Rotation.from_rotvec(np.outer(np.radians(angles_deg), axis)).as_matrix()    # (T, 3, 3)
+    inverse = np.linalg.inv(pose)
+    local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame
+    # turning the model by S is turning the scan points by S^T in the model frame
+    turned = np.einsum("tji,nj->tni", turns, local)
+    distance, _ = surface.tree.query(turned.reshape(-1, 3), distance_upper_bound=tolerance_mm)
+    cost = np.minimum(distance, tolerance_mm).reshape(len(turns), -1) ** 2
+    best = turns[int(np.argmin(cost.mean(axis=1)))]
+    result = pose.copy()
+    result[:3, :3] = pose[:3, :3] @ best
+    return result

@@ -438,20 +438,28 @@ def truncated_depth_error(stack: TemplateStack, patches: np.ndarray, valid: np.n
     Like the rms of `masked_ncc`, but each pixel's residual counts at most `limit_mm`:
     one pixel of floor under a template's corner no longer outweighs the shape of the
     whole part. The offset between scan and template starts at the mean difference and
-    is pulled toward the bulk of the pixels by `rounds` clipped means.
+    is pulled toward the bulk of the pixels by `rounds` clipped means. Only the
+    templates' inner pixels are gathered, so the work is a fraction of (K, S, P).
 
     Returns
     -------
     (K, S) ndarray, mm
     """
-    weight = stack.weights[0][:, None, :] * valid
+    inner = stack.weights[0] > 0
+    longest = max(int(inner.sum(axis=1).max()), 1)
+    order = np.argsort(~inner, axis=1, kind="stable")[:, :longest]           # inner pixels first
+    used = np.take_along_axis(inner, order, axis=1)                          # (K, L): padding is False
+    template = np.take_along_axis(stack.values[1], order, axis=1)            # (K, L)
+    gathered = np.take_along_axis(patches, order[:, None, :], axis=2).astype(np.float32)
+    weight = (np.take_along_axis(valid, order[:, None, :], axis=2) & used[:, None, :]).astype(np.float32)
     count = np.maximum(weight.sum(axis=-1), 1.0)
-    residual = np.where(valid, patches, 0.0) - stack.values[1][:, None, :]
+    residual = gathered - template[:, None, :]
     offset = (weight * residual).sum(axis=-1) / count
+    limit = np.float32(limit_mm)
     for _ in range(rounds):
-        clipped = np.clip(residual - offset[..., None], -limit_mm, limit_mm)
+        clipped = np.clip(residual - offset[..., None], -limit, limit)
         offset += (weight * clipped).sum(axis=-1) / count
-    squared = np.minimum((residual - offset[..., None]) ** 2, limit_mm**2)
+    squared = np.minimum(np.square(residual - offset[..., None]), limit * limit)
     return np.sqrt((weight * squared).sum(axis=-1) / count)
 
 

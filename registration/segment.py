@@ -114,7 +114,8 @@ class Candidate:
     mask : (H, W) bool ndarray
         The part's pixels in the whole scan.
     algorithm : int
-        1 if a single label was a whole part, 2 if labels had to be joined (thesis §3.4).
+        1 if a single label was a whole part, 2 if labels had to be joined (thesis §3.4),
+        0 if neither made a part of the top (what lies at the top is handed on as it is).
     top_mm : float
         Height of the true top the segmentation started from.
     window : tuple of slice
@@ -329,8 +330,9 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
             and (joined & chosen).any() else None
     elif joined is not None:
         chosen, algorithm, alternative = joined, 2, None
-    else:
-        return None
+    else:  # neither algorithm made a part of the top: hand on what lies there, to be judged or set aside
+        at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
+        chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
     return Candidate(_in_scan(chosen, local, window, usable.shape, config), algorithm, float(top), window,
                      alternative=None if alternative is None
                      else _in_scan(alternative, local, window, usable.shape, config))

@@ -47,6 +47,9 @@ class VerifyConfig:
         Least fraction of agreeing pixels for a pick.
     max_covered : float
         Most fraction of the footprint something may lie on for a pick.
+    max_doubt : float
+        A pick covered, or shadowed by something higher close by, over more than this
+        fraction is doubtful: kept, but after picks that are not.
     min_measured : float
         Least fraction of the footprint the scan must show, for any verdict.
     edge_px : int
@@ -68,6 +71,7 @@ class VerifyConfig:
     min_confidence: float = 0.8
     sure_confidence: float = 0.97
     max_covered: float = 0.03
+    max_doubt: float = 0.05
     min_measured: float = 0.3
     edge_px: int = 1
     steep_deg: float = 65.0
@@ -99,6 +103,9 @@ class Verdict:
     model_heights : (H, W) ndarray
         The model's heights there (NaN elsewhere).
     accepted : bool
+    shadowed : float
+        Footprint pixels missing in the shadow of other surfaces (something higher
+        close by, perhaps lying on the part), over all judged pixels.
     """
 
     confidence: float
@@ -110,6 +117,7 @@ class Verdict:
     footprint: np.ndarray
     model_heights: np.ndarray
     accepted: bool
+    shadowed: float = 0.0
 
 
 class PosedModel:
@@ -180,10 +188,14 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     agree = int((np.abs(difference) <= config.agree_mm).sum())
     above = int((difference > config.agree_mm).sum())
     below = int((difference < -config.agree_mm).sum())
-    unexplained = 0
+    unexplained = shadowed = 0
     if camera is not None:
         unseen = expected_missing(heights, model_heights, calibration, config, camera)
         unexplained = int((judged & ~scanned & ~unseen).sum())
+        # missing because something else, higher, stands in the camera's way: it may lie on the part
+        others = np.where(footprint, np.nan, heights)
+        by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)
+        shadowed = int((judged & ~scanned & by_others).sum())
     n = max(agree + above + below + unexplained, 1)
     continued = outline_continued(heights, model_heights, footprint, config)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
@@ -191,7 +203,7 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
                 and measured_fraction >= config.min_measured and continued <= config.max_continued)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint,
-                   model_heights, accepted)
+                   model_heights, accepted, shadowed / max(int(judged.sum()), 1))
 
 
 def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration: Calibration,

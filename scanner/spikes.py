@@ -103,18 +103,20 @@ def lower_virtual_plane(heights: np.ndarray, max_spike_px: int = 100, step_mm: f
 
 def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_spike_px: int = 100,
                 labels: tuple[np.ndarray, int] | None = None) -> np.ndarray:
-    """Spike pixels: surface patches that lie wholly above the virtual plane, are no larger
-    than `max_spike_px` and stand apart from everything around them by a jump of more than
-    `min_jump_mm` (see `continuous_components`, whose result may be passed as `labels`).
+    """Spike pixels: surface patches that lie above the virtual plane (most of their pixels:
+    a reflection is rough and may dip below it), are no larger than `max_spike_px` and
+    stand apart from everything around them by a jump of more than `min_jump_mm` (see
+    `continuous_components`, whose result may be passed as `labels`).
 
     Returns
     -------
     (H, W) ndarray of bool
     """
     labels, n = labels if labels is not None else continuous_components(heights, min_jump_mm)
-    lowest = np.asarray(ndimage.minimum(heights, labels, np.arange(1, n + 1))).reshape(-1)
+    index = np.arange(1, n + 1)
+    middle = np.asarray(ndimage.median(heights, labels, index)).reshape(-1)
     sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
-    is_spike = np.concatenate([[False], (lowest > plane_mm) & (sizes <= max_spike_px)])
+    is_spike = np.concatenate([[False], (middle > plane_mm) & (sizes <= max_spike_px)])
     return is_spike[labels]
 
 
