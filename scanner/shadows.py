@@ -20,6 +20,8 @@ from .calibration import Calibration
 
 # Which run length, among the shadows on the camera's side, stands for the angle (see `estimate_camera`).
 SHADOW_PERCENTILE = 50
+# Fewer shadows than this say too little about the camera.
+MIN_SHADOWS = 10
 
 
 @dataclass(frozen=True)
@@ -90,23 +92,30 @@ def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: 
     min_run_px : int
         Shorter runs are dropouts, not shadows.
     """
-    rises, sides = [], []
     valid = np.isfinite(heights)
-    for c in range(heights.shape[1]):
-        column, ok = heights[:, c], valid[:, c]
-        edges = np.flatnonzero(np.diff(ok.astype(np.int8)))
-        # runs of missing pixels bounded by measured ones on both ends
-        for start, stop in zip(edges[:-1], edges[1:]):
-            if ok[start] and not ok[start + 1] and ok[stop + 1]:
-                length = stop - start
-                before, after = column[start], column[stop + 1]
-                step = after - before
-                if length >= min_run_px and abs(step) >= min_step_mm:
-                    sides.append(1 if step > 0 else -1)
-                    rises.append(length * calibration.y_pitch_mm / abs(step))
-    if len(sides) < 10:
+    # runs of missing pixels along each column, bounded by measured pixels at both ends
+    step = np.diff(valid.astype(np.int8), axis=0)
+    starts_r, starts_c = np.nonzero(step == -1)      # row r valid, row r + 1 missing
+    stops_r, stops_c = np.nonzero(step == 1)         # row r missing, row r + 1 valid
+    start_key = starts_c * heights.shape[0] + starts_r
+    stop_key = stops_c * heights.shape[0] + stops_r
+    order_start, order_stop = np.argsort(start_key), np.argsort(stop_key)
+    start_key, stop_key = start_key[order_start], stop_key[order_stop]
+    # each run ends at the first stop after its start, in the same column
+    ends = np.searchsorted(stop_key, start_key)
+    inside = ends < len(stop_key)
+    start_key, ends = start_key[inside], ends[inside]
+    end_key = stop_key[ends]
+    same_column = end_key // heights.shape[0] == start_key // heights.shape[0]
+    start_key, end_key = start_key[same_column], end_key[same_column]
+    column, start_row, stop_row = start_key // heights.shape[0], start_key % heights.shape[0], end_key % heights.shape[0]
+    length = stop_row - start_row
+    step_mm = heights[stop_row + 1, column] - heights[start_row, column]
+    shadow = (length >= min_run_px) & (np.abs(step_mm) >= min_step_mm)
+    sides = np.where(step_mm[shadow] > 0, 1, -1)
+    rises = length[shadow] * calibration.y_pitch_mm / np.abs(step_mm[shadow])
+    if len(sides) < MIN_SHADOWS:
         return None
-    sides, rises = np.array(sides), np.array(rises)
     side = 1 if (sides > 0).sum() >= (sides < 0).sum() else -1
     # A run can end on a lower part (shorter) or take in the part's own steep wall (longer):
     # the median of the runs on the camera's side stands for the angle.

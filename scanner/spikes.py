@@ -113,10 +113,16 @@ def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_sp
     (H, W) ndarray of bool
     """
     labels, n = labels if labels is not None else continuous_components(heights, min_jump_mm)
-    index = np.arange(1, n + 1)
-    middle = np.asarray(ndimage.median(heights, labels, index)).reshape(-1)
-    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
-    is_spike = np.concatenate([[False], (middle > plane_mm) & (sizes <= max_spike_px)])
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    small = np.flatnonzero(sizes <= max_spike_px)
+    small = small[small > 0]
+    is_spike = np.zeros(n + 1, bool)
+    if small.size:  # only patches small enough to be spikes need their median
+        highest = np.asarray(ndimage.maximum(heights, labels, small)).reshape(-1)
+        maybe = small[highest > plane_mm]
+        if maybe.size:
+            middle = np.asarray(ndimage.median(heights, labels, maybe)).reshape(-1)
+            is_spike[maybe[middle > plane_mm]] = True
     return is_spike[labels]
 
 
