@@ -21,6 +21,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+# Scan points the spin search compares at most.
+SPIN_POINTS = 300
+
 
 @dataclass(frozen=True)
 class RefineConfig:
@@ -198,6 +201,8 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query.
     """
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    if len(scan_points) > SPIN_POINTS:  # an even subset says as much about the turn
+        scan_points = scan_points[np.linspace(0, len(scan_points) - 1, SPIN_POINTS).astype(int)]
     turns = Rotation.from_rotvec(np.outer(np.radians(angles_deg), axis)).as_matrix()    # (T, 3, 3)
     inverse = np.linalg.inv(pose)
     local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame

@@ -62,19 +62,25 @@ class Camera:
         -------
         (H, W) bool ndarray
         """
-        rise = calibration.y_pitch_mm / math.tan(math.radians(self.triangulation_angle_deg))  # mm per row
-        field = np.where(np.isfinite(occluders), occluders, -np.inf)
-        z = np.where(np.isfinite(heights), heights, np.inf)
-        reach = np.nanmax(occluders) - np.nanmin(heights) if np.isfinite(heights).any() else 0.0
-        steps = int(min(heights.shape[0], max(0.0, math.ceil(reach / rise)) if np.isfinite(reach) else 0))
         hidden = np.zeros(heights.shape, bool)
-        for k in range(1, steps + 1):
-            shifted = np.full(field.shape, -np.inf)
+        rows, cols = np.nonzero(np.isfinite(heights))
+        if rows.size == 0:
+            return hidden
+        rise = calibration.y_pitch_mm / math.tan(math.radians(self.triangulation_angle_deg))  # mm per row
+        reach = float(np.nanmax(occluders)) - float(np.nanmin(heights[rows, cols])) if np.isfinite(occluders).any() else 0
+        steps = int(min(heights.shape[0], max(0, math.ceil(reach / rise))))
+        # only the rows of the tested surface and those between it and the camera matter
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        lo, hi = (r0, min(heights.shape[0], r1 + steps)) if self.side > 0 else (max(0, r0 - steps), r1)
+        field = np.where(np.isfinite(occluders[lo:hi, c0:c1]), occluders[lo:hi, c0:c1], -np.inf)
+        z = np.where(np.isfinite(heights[lo:hi, c0:c1]), heights[lo:hi, c0:c1], np.inf)
+        local = np.zeros(z.shape, bool)
+        for k in range(1, min(steps, len(z) - 1) + 1):
             if self.side > 0:   # the camera is toward +y: look at rows below (larger r)
-                shifted[:-k] = field[k:]
+                local[:-k] |= field[k:] > z[:-k] + k * rise + margin_mm
             else:
-                shifted[k:] = field[:-k]
-            hidden |= shifted > z + k * rise + margin_mm
+                local[k:] |= field[:-k] > z[k:] + k * rise + margin_mm
+        hidden[lo:hi, c0:c1] = local
         return hidden & np.isfinite(heights)
 
 
