@@ -104,6 +104,8 @@ def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_d
     from scanner.ivc3d import IVC3DConfig
     from scanner.scene import SceneConfig, simulate_piles, simulate_sequence
 
+    if standing > parts:
+        raise UserError(f"--standing {standing} is more than --parts {parts}")
     part = _load_part(model)
     calibration = load_calibration(calibration_path) or Calibration()
     sensor = IVC3DConfig(triangulation_angle_deg=angle_deg, camera_side=1 if camera_side == "+y" else -1,

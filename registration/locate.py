@@ -254,10 +254,13 @@ class Locator:
                                   np.arange(0.0, self.spin_period_deg, 2 * step),
                                   self.config.refine.correspondence_mm[0])
             refined = refine_pose(points, start, self.surface, self.config.refine)
-            if self.spin_period_deg:  # once refined, the turn about the axis shows more clearly
-                refined.pose = best_spin(points, refined.pose, self.surface, self.symmetry.axis,
-                                         np.arange(-2 * step, 2 * step + 1e-9, step / 2),
-                                         self.config.refine.correspondence_mm[-1])
+            if self.spin_period_deg:
+                # Once refined, the turn about the axis shows clearly, and a wrong turn may have held
+                # the axis off by a degree or two: turn it right and let ICP settle the rest.
+                turned = best_spin(points, refined.pose, self.surface, self.symmetry.axis,
+                                   np.arange(0.0, self.spin_period_deg, step), self.config.refine.correspondence_mm[-1])
+                settle = replace(self.config.refine, correspondence_mm=self.config.refine.correspondence_mm[-2:])
+                refined = refine_pose(points, turned, self.surface, settle)
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
                                   state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,

@@ -48,8 +48,7 @@ class RefineConfig:
         ...and turn it at most this much.
     spin_step_deg : float
         Step of the search over turns about the part's axis that the database's
-        sampling left out (see `best_spin`): twice this over a whole period before ICP,
-        half of it within two steps after.
+        sampling left out (see `best_spin`): twice this before ICP, this after it.
     """
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
