@@ -15,7 +15,9 @@ from scanner.calibration import Calibration
 from scanner.parts import Symmetry
 
 from .mesh import mesh_sha256
-from .render import Occlusion, TemplateGrid, render_templates
+from scanner.shadows import Camera
+
+from .render import TemplateGrid, render_templates
 from .revolve import surface_of_revolution
 from .sampling import detect_symmetry, grid_rotations, so3_rotations
 from .store import TemplateDatabase
@@ -39,8 +41,8 @@ class DatabaseConfig:
         The part's symmetry; None detects it from the mesh.
     symmetry_tolerance_mm : float
         How far a symmetry may move the surface, when detected.
-    occlusion : Occlusion or None
-        Render what the scanner's camera sees (its shadows) rather than the full top view.
+    occlusion : Camera or None
+        The scanner's camera: render what it sees (its shadows) rather than the full top view.
     margin_px : int
         Empty pixels around the part's circumscribed disc in every template.
     """
@@ -49,7 +51,7 @@ class DatabaseConfig:
     sampling: Literal["grid", "so3", "auto"] = "auto"
     symmetry: Symmetry | None = None
     symmetry_tolerance_mm: float = 0.05
-    occlusion: Occlusion | None = None
+    occlusion: Camera | None = None
     margin_px: int = 2
 
 
@@ -92,7 +94,7 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
         "mesh_symmetry": mesh_symmetry.to_dict(),
         "occlusion": None if config.occlusion is None else {
             "triangulation_angle_deg": config.occlusion.triangulation_angle_deg,
-            "camera_side": config.occlusion.camera_side},
+            "camera_side": config.occlusion.side},
         "margin_px": config.margin_px,
         "template_mesh": template_mesh,
     }

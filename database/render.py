@@ -24,6 +24,7 @@ import numpy as np
 
 from scanner.calibration import Calibration
 from scanner.ivc3d import occluded
+from scanner.shadows import Camera
 
 # Empty pixels around the part's circumscribed disc, so that the outline has background on every side.
 TEMPLATE_MARGIN_PX = 2
@@ -65,25 +66,6 @@ class TemplateGrid:
         return cls((2 * half_rows + 1, 2 * half_cols + 1), calibration.x_pitch_mm, calibration.y_pitch_mm)
 
 
-@dataclass(frozen=True)
-class Occlusion:
-    """The scanner's camera, for templates that show only what it can see.
-
-    Attributes
-    ----------
-    triangulation_angle_deg : float
-    camera_side : int
-        +1: camera toward +y of the laser sheet; -1: toward -y.
-    """
-
-    triangulation_angle_deg: float = 30.0
-    camera_side: int = 1
-
-    def camera_direction(self) -> np.ndarray:
-        a = math.radians(self.triangulation_angle_deg)
-        return np.array([0.0, self.camera_side * math.sin(a), math.cos(a)])
-
-
 @dataclass
 class Templates:
     """Rendered templates.
@@ -103,7 +85,7 @@ class Templates:
     origin_z: np.ndarray
 
 
-def render_templates(mesh, rotations: np.ndarray, grid: TemplateGrid, occlusion: Occlusion | None = None,
+def render_templates(mesh, rotations: np.ndarray, grid: TemplateGrid, occlusion: Camera | None = None,
                      progress=None) -> Templates:
     """Raycast `mesh` from straight above at each rotation.
 
@@ -114,8 +96,8 @@ def render_templates(mesh, rotations: np.ndarray, grid: TemplateGrid, occlusion:
     rotations : (K, 3, 3) ndarray
         Model -> scanner rotations.
     grid : TemplateGrid
-    occlusion : Occlusion, optional
-        Leave out what the scanner's camera would not see.
+    occlusion : Camera, optional
+        The scanner's camera: leave out what it would not see.
     progress : callable, optional
         Called as ``progress(done, total)`` after each batch with the templates it rendered.
 
@@ -166,12 +148,12 @@ def lowest_z(mesh, rotation: np.ndarray) -> float:
     return float((np.asarray(mesh.vertices) @ rotation[2]).min())
 
 
-def _hidden_from_camera(scene, rotations, rays, t_hit, hit, normals, occlusion: Occlusion) -> np.ndarray:
+def _hidden_from_camera(scene, rotations, rays, t_hit, hit, normals, camera: Camera) -> np.ndarray:
     """Which hits the scanner's camera cannot see, computed in the model frame."""
-    camera = occlusion.camera_direction().astype(np.float32) @ rotations  # R^T c, per template
-    camera = np.broadcast_to(camera[:, None, :], rays[..., :3].shape)
+    direction = camera.direction.astype(np.float32) @ rotations  # R^T c, per template
+    direction = np.broadcast_to(direction[:, None, :], rays[..., :3].shape)
     points = rays[..., :3] + rays[..., 3:] * np.where(hit, t_hit, 0.0)[..., None]
     hidden = np.zeros(hit.shape, bool)
     hidden[hit] = occluded(scene, points[hit].astype(np.float64), normals[hit].astype(np.float64),
-                           camera[hit].astype(np.float64))
+                           direction[hit].astype(np.float64))
     return hidden

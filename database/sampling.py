@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from scanner.parts import Symmetry
@@ -128,8 +129,8 @@ def detect_symmetry(mesh, tolerance_mm: float = 0.05, samples: int = 4000, seed:
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    rng = np.random.default_rng(seed)
-    points = _surface_samples(mesh, samples, rng)
+    # points spread over the surface by area, plus the vertices, which carry the corners
+    points = np.vstack([trimesh.sample.sample_surface(mesh, samples, seed=seed)[0], mesh.vertices])
 
     def symmetric(axis: np.ndarray, deg: float) -> bool:
         moved = Rotation.from_rotvec(axis * math.radians(deg)).apply(points)
@@ -146,18 +147,6 @@ def detect_symmetry(mesh, tolerance_mm: float = 0.05, samples: int = 4000, seed:
                 best = Symmetry(_canonical(axis), order)
                 break
     return best
-
-
-def _surface_samples(mesh, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Points spread over the surface by area (seeded), plus the vertices, which carry the corners."""
-    areas = mesh.area_faces / mesh.area_faces.sum()
-    faces = rng.choice(len(mesh.faces), size=count, p=areas)
-    u, v = rng.random((2, count))
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    tri = mesh.triangles[faces]
-    points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    return np.vstack([points, mesh.vertices])
 
 
 def _canonical(axis: np.ndarray) -> np.ndarray:

@@ -176,13 +176,13 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
     from tqdm import tqdm
 
     from database.build import DatabaseConfig, build_database
-    from database.render import Occlusion
+    from scanner.shadows import Camera
 
     mesh, name, declared = _load_model(model, scale)
     config = DatabaseConfig(
         step_deg=step_deg, sampling=sampling,
         symmetry=_parse_symmetry(symmetry, axis, declared),
-        occlusion=Occlusion(angle_deg, 1 if camera_side == "+y" else -1) if occlusion else None)
+        occlusion=Camera(angle_deg, 1 if camera_side == "+y" else -1) if occlusion else None)
     calibration = load_calibration(calibration_path) or Calibration()
     with tqdm(desc="build-db", unit="template") as bar:
         def progress(done: int, total: int) -> None:

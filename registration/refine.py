@@ -18,11 +18,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 # Scan points the spin search compares at most.
 SPIN_POINTS = 300
+# A model surface gets at least this many points, however coarse the spacing.
+MIN_SURFACE_POINTS = 100
 
 
 @dataclass(frozen=True)
@@ -98,15 +101,8 @@ class ModelSurface:
     """
 
     def __init__(self, mesh, spacing_mm: float, seed: int = 0):
-        rng = np.random.default_rng(seed)
-        count = max(100, int(math.ceil(mesh.area / spacing_mm**2)))
-        areas = mesh.area_faces / mesh.area_faces.sum()
-        faces = rng.choice(len(mesh.faces), size=count, p=areas)
-        u, v = rng.random((2, count))
-        flip = u + v > 1
-        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-        tri = mesh.triangles[faces]
-        self.points = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+        count = max(MIN_SURFACE_POINTS, int(math.ceil(mesh.area / spacing_mm**2)))
+        self.points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
         self.normals = np.asarray(mesh.face_normals)[faces]
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
         self.tree = cKDTree(self.points)

@@ -59,7 +59,10 @@ class VerifyConfig:
     steep_deg : float
         Model faces steeper than this may drop out of the scan; missing data there says nothing.
     ring_px : int
-        Width of the ring around the footprint where the outline is checked.
+        Width of the ring around the footprint where the outline is checked...
+    ring_gap_px : int
+        ...this far out from the footprint: closer in, an outline a pixel or two off
+        (the bolt's head turned a few degrees) would look carried on.
     max_continued : float
         Most fraction of the measured ring that may carry on at the model's height...
     min_ring_measured : float
@@ -76,6 +79,7 @@ class VerifyConfig:
     edge_px: int = 1
     steep_deg: float = 65.0
     ring_px: int = 2
+    ring_gap_px: int = 2
     max_continued: float = 0.25
     min_ring_measured: float = 0.2
 
@@ -225,7 +229,8 @@ def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint:
     """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height."""
     if not footprint.any():
         return 0.0
-    around = ndimage.binary_dilation(footprint, iterations=config.ring_px) & ~footprint
+    inside = ndimage.binary_dilation(footprint, iterations=config.ring_gap_px) if config.ring_gap_px else footprint
+    around = ndimage.binary_dilation(inside, iterations=config.ring_px) & ~inside
     ring = around & np.isfinite(heights)
     if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0

@@ -15,7 +15,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 import database.render as render
-from database.render import Occlusion, TemplateGrid, lowest_z, render_templates
+from database.render import TemplateGrid, lowest_z, render_templates
+from scanner.shadows import Camera
 from database.sampling import rot_x, rot_z
 from scanner.calibration import Calibration
 from scanner.parts import bundled_bolt
@@ -225,8 +226,8 @@ def test_progress_once_for_a_small_database():
 
 # --------------------------------------------------------------------------- occlusion
 def test_occlusion_camera_direction():
-    np.testing.assert_allclose(Occlusion(30, 1).camera_direction(), [0, 0.5, math.sqrt(3) / 2], atol=1e-12)
-    np.testing.assert_allclose(Occlusion(30, -1).camera_direction(), [0, -0.5, math.sqrt(3) / 2], atol=1e-12)
+    np.testing.assert_allclose(Camera(30, 1).direction, [0, 0.5, math.sqrt(3) / 2], atol=1e-12)
+    np.testing.assert_allclose(Camera(30, -1).direction, [0, -0.5, math.sqrt(3) / 2], atol=1e-12)
 
 
 @pytest.mark.parametrize("side", [1, -1])
@@ -235,7 +236,7 @@ def test_occlusion_hides_nothing_of_a_convex_box_on_the_plane(side):
     grid = _grid(box)
     rotations = np.array([np.eye(3), rot_x(90), rot_z(30)])
     plain = render_templates(box, rotations, grid)
-    seen = render_templates(box, rotations, grid, Occlusion(30, side))
+    seen = render_templates(box, rotations, grid, Camera(30, side))
     np.testing.assert_array_equal(seen.mask, plain.mask)
     np.testing.assert_array_equal(seen.depth, plain.depth)
 
@@ -260,7 +261,7 @@ def test_occlusion_hides_the_floor_behind_the_wall_away_from_the_camera(l_shape,
     mesh, grid = l_shape
     R = rot_z(turn_deg)[None]
     plain = render_templates(mesh, R, grid)
-    seen = render_templates(mesh, R, grid, Occlusion(30, side))
+    seen = render_templates(mesh, R, grid, Camera(30, side))
     removed = plain.mask[0] & ~seen.mask[0]
     assert not (seen.mask[0] & ~plain.mask[0]).any()  # a strict subset ...
     assert removed.any()                               # ... that loses pixels
