@@ -24,7 +24,7 @@ from scanner.spikes import SpikeConfig, remove_spikes
 
 from .metrics import rotation_error_deg
 from .pose import PoseEstimate
-from .refine import ModelSurface, RefineConfig, best_spin, refine_pose
+from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
 from .verify import PosedModel, VerifyConfig, verify_pose
@@ -261,6 +261,11 @@ class Locator:
                                    np.arange(0.0, self.spin_period_deg, step), self.config.refine.correspondence_mm[-1])
                 settle = replace(self.config.refine, correspondence_mm=self.config.refine.correspondence_mm[-2:])
                 refined = refine_pose(points, turned, self.surface, settle)
+            if refined.unobserved:  # a flat top or a bare shank: its outline says where it lies
+                refined.pose = align_outline(refined.pose, refined.weak, state.heights,
+                                             self.model.heights(refined.pose, state.calibration), state.calibration,
+                                             self.config.refine, self.config.segment.edge_jump_mm,
+                                             self.config.verify.agree_mm)
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
                                   state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,

@@ -15,7 +15,7 @@ pose's position along the others, and may not move or turn beyond a bound at all
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -26,6 +26,14 @@ from scipy.spatial.transform import Rotation
 SPIN_POINTS = 300
 # A model surface gets at least this many points, however coarse the spacing.
 MIN_SURFACE_POINTS = 100
+# Outline alignment: a weak direction needs this much horizontal component, the outline this
+# many visible pixels; distances count up to this many pixels; the fine search steps a pitch / this.
+OUTLINE_MIN_COMPONENT = 0.3
+OUTLINE_MIN_PIXELS = 12
+OUTLINE_CAP_PX = 4
+OUTLINE_REFINE = 5
+# ...and a shift is taken only if it brings the outline this much closer (a fraction of the distance before).
+OUTLINE_GAIN = 0.8
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,8 @@ class Refinement:
         Translation directions the visible surface did not pin down (kept from the rough pose).
     clamped : bool
         Whether the bound on the motion from the rough pose was hit.
+    weak : (3, n) ndarray
+        Those directions, as unit columns (scanner frame).
     """
 
     pose: np.ndarray
@@ -87,6 +97,7 @@ class Refinement:
     rmse_mm: float
     unobserved: int
     clamped: bool
+    weak: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))
 
 
 class ModelSurface:
@@ -139,12 +150,12 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     pose = np.linalg.inv(estimate)
     matched = np.asarray(result.correspondence_set)
     normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
-    guarded, unobserved, clamped = guard_translation(rough_pose, pose, normals, config)
-    return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), unobserved, clamped)
+    guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
+    return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), weak.shape[1], clamped, weak)
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
-                      config: RefineConfig) -> tuple[np.ndarray, int, bool]:
+                      config: RefineConfig) -> tuple[np.ndarray, np.ndarray, bool]:
     """Keep ICP's motion of the origin only along directions the visible surface observes, within bounds.
 
     Point-to-plane ICP learns about a translation along direction v only from
@@ -157,20 +168,17 @@ def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndar
     Returns
     -------
     pose : (4, 4) ndarray
-    unobserved : int
-        Translation directions left to the rough pose (0 to 3).
+    weak : (3, n) ndarray
+        The n translation directions left to the rough pose (0 to 3), unit columns.
     clamped : bool
     """
     guarded = pose.copy()
     shift = pose[:3, 3] - rough_pose[:3, 3]
-    unobserved = 3
+    weak_directions = np.eye(3)
     if len(normals) >= 3:
         values, vectors = np.linalg.eigh(normals.T @ normals)
-        weak = values < config.observed_ratio * values.max()
-        unobserved = int(weak.sum())
-        shift -= vectors[:, weak] @ (vectors[:, weak].T @ shift)
-    else:
-        shift[:] = 0.0
+        weak_directions = vectors[:, values < config.observed_ratio * values.max()]
+    shift -= weak_directions @ (weak_directions.T @ shift)
     clamped = False
     length = float(np.linalg.norm(shift))
     if length > config.max_shift_mm:
@@ -183,7 +191,7 @@ def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndar
         guarded[:3, :3] = turn.as_matrix() @ rough_pose[:3, :3]
         clamped = True
     guarded[:3, 3] = rough_pose[:3, 3] + shift
-    return guarded, unobserved, clamped
+    return guarded, weak_directions, clamped
 
 
 def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, axis: np.ndarray,
@@ -209,3 +217,64 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     result = pose.copy()
     result[:3, :3] = pose[:3, :3] @ best
     return result
+
+
+def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
+                  calibration, config: RefineConfig, edge_jump_mm: float, agree_mm: float) -> np.ndarray:
+    """Slide the pose along the directions ICP could not observe until its outline lies on the scan's edges.
+
+    A standing bolt's flat top tells ICP nothing about where it lies sideways, but its
+    outline does: the model's visible outline pixels (footprint pixels on its border
+    where the scan agrees with it) should fall on the scan's edges (height jumps and the
+    border of missing data). The shift along the weak directions' horizontal parts that
+    brings them there (mean distance, by a distance transform of the edges, coarse to
+    fine within `max_shift_mm`) is applied to the pose.
+
+    Parameters
+    ----------
+    pose : (4, 4) ndarray
+    weak : (3, n) ndarray
+        Directions left unobserved (`Refinement.weak`).
+    heights, model_heights : (H, W) ndarray
+        The scan, and the model raycast at `pose` (NaN off the model).
+    calibration : Calibration
+    config : RefineConfig
+    edge_jump_mm, agree_mm : float
+        A height step that makes an edge; how close scan and model count as agreeing.
+    """
+    from scipy import ndimage
+
+    from .segment import depth_edges
+
+    plane = weak[:2][:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    footprint = np.isfinite(model_heights)
+    if plane.shape[1] == 0 or not footprint.any():
+        return pose
+    rows, cols = np.nonzero(footprint)
+    pad = int(math.ceil(config.max_shift_mm / min(calibration.x_pitch_mm, calibration.y_pitch_mm))) + 2
+    window = (slice(max(0, rows.min() - pad), rows.max() + pad + 1), slice(max(0, cols.min() - pad), cols.max() + pad + 1))
+    scan, model, inside = heights[window], model_heights[window], footprint[window]
+    edges = depth_edges(scan, edge_jump_mm)
+    border = inside & ~ndimage.binary_erosion(inside) & np.isfinite(scan) & (np.abs(scan - model) <= agree_mm)
+    if border.sum() < OUTLINE_MIN_PIXELS or not edges.any():
+        return pose
+    distance = ndimage.distance_transform_edt(~edges, sampling=(calibration.y_pitch_mm, calibration.x_pitch_mm))
+    r, c = np.nonzero(border)
+    basis, _ = np.linalg.qr(plane)                       # orthonormal horizontal directions (2, m)
+    pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    def cost(grid: np.ndarray) -> np.ndarray:
+        shifts = grid @ basis.T                          # (S, 2): x, y in mm
+        at = [r[None] + shifts[:, 1:2] / calibration.y_pitch_mm, c[None] + shifts[:, 0:1] / calibration.x_pitch_mm]
+        values = ndimage.map_coordinates(distance, [a.ravel() for a in at], order=1, mode="nearest")
+        return np.minimum(values, OUTLINE_CAP_PX * pitch).reshape(len(grid), -1).mean(axis=1)
+
+    best = np.zeros(basis.shape[1])
+    for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
+        axes = [np.arange(-reach, reach + 1e-9, step)] * basis.shape[1]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, basis.shape[1]) + best
+        best = grid[int(np.argmin(cost(grid)))]
+    if cost(best[None])[0] > OUTLINE_GAIN * cost(np.zeros((1, basis.shape[1])))[0]:
+        return pose  # not clearly better than where it was: noise, not an outline
+    moved = pose.copy()
+    moved[:2, 3] += basis @ best
+    return moved

@@ -34,6 +34,8 @@ from scanner.calibration import Calibration
 # Share of a pooled template block that must lie inside the template's inner mask, or outline.
 INNER_BLOCK_SHARE = 0.75
 OUTLINE_BLOCK_SHARE = 0.5
+# Axis directions closer than this (as unit-vector components) are one view.
+VIEW_TOLERANCE = 1e-6
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
@@ -59,6 +61,8 @@ class RoughConfig:
         Hypotheses whose rotations lie closer than this (up to symmetry) are one.
     robust_mm : float
         At full resolution a pixel's height residual counts at most this much.
+    min_iou : float
+        A placement must overlap the candidate at least this much (intersection over union).
     """
 
     coarse_factor: int = 4
@@ -68,6 +72,7 @@ class RoughConfig:
     min_coverage: float = 0.4
     distinct_deg: float = 10.0
     robust_mm: float = 2.0
+    min_iou: float = 0.25
 
 
 @dataclass
@@ -244,6 +249,7 @@ class TemplateIndex:
     coarse: TemplateStack
     coarse_shape: tuple[int, int]
     edge_px: int = 1
+    view: np.ndarray | None = None
 
     @classmethod
     def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1) -> "TemplateIndex":
@@ -251,7 +257,23 @@ class TemplateIndex:
         inner = full.weights[0].reshape(database.mask.shape) > 0
         depth, inner_mask = pool(database.depth, inner, factor, INNER_BLOCK_SHARE)
         _, mask = pool(database.depth, database.mask, factor, OUTLINE_BLOCK_SHARE)
-        return cls(database, factor, TemplateStack.of(depth, mask, inner_mask & mask), depth.shape[1:], edge_px)
+        return cls(database, factor, TemplateStack.of(depth, mask, inner_mask & mask), depth.shape[1:], edge_px,
+                   view_ids(database))
+
+
+def view_ids(database: TemplateDatabase) -> np.ndarray:
+    """An id per template; templates with the same id show the same view.
+
+    For a part taken as round about its axis a template depends only on where the axis
+    points: the thesis's grid has 36 copies of the view straight along it.
+    """
+    symmetry = database.symmetry
+    if not symmetry.continuous:
+        return np.arange(len(database))
+    axis = np.asarray(symmetry.axis, float) / np.linalg.norm(symmetry.axis)
+    pointing = np.round(database.rotations @ axis / VIEW_TOLERANCE).astype(np.int64)
+    _, ids = np.unique(pointing, axis=0, return_inverse=True)
+    return ids.reshape(-1)
 
 
 @dataclass
@@ -329,7 +351,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
     ranked, corners = coarse_search(index, window, reach, config)
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
-                             config.robust_mm)
+                             config.robust_mm, config.min_iou)
     chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
 
@@ -349,16 +371,20 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
     steps = (2 * reach[0] // f + 1, 2 * reach[1] // f + 1)
     grid = np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
     values, valid, candidate = window.patches(index.coarse_shape, grid, f)
-    error = placement_error(index.coarse, values, valid, candidate, config.min_coverage)
+    error = placement_error(index.coarse, values, valid, candidate, config.min_coverage, min_iou=config.min_iou)
     best = np.argmin(error, axis=1)
     best_error = error[np.arange(len(error)), best]
-    ranked = np.array([k for k in np.argsort(best_error)[:config.refine_count] if np.isfinite(best_error[k])],
-                      dtype=int)
+    order = [k for k in np.argsort(best_error) if np.isfinite(best_error[k])]
+    if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
+        _, first = np.unique(index.view[order], return_index=True)
+        order = [order[i] for i in sorted(first)]
+    ranked = np.array(order[:config.refine_count], dtype=int)
     return ranked, grid[best[ranked]] * f
 
 
 def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, corners: np.ndarray, reach: int,
-                min_coverage: float, edge_px: int = 1, robust_mm: float | None = None) -> list[tuple[int, np.ndarray]]:
+                min_coverage: float, edge_px: int = 1, robust_mm: float | None = None,
+                min_iou: float = 0.0) -> list[tuple[int, np.ndarray]]:
     """Step 2: the best templates at full resolution, each within `reach` px of its coarse placement,
     scored with the robust depth error (`truncated_depth_error`) where `robust_mm` is given.
 
@@ -378,7 +404,7 @@ def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, 
     _, candidate = shifted_patches(window.heights, window.candidate, (h, w), flat)
     n, s = placed.shape[:2]
     error = placement_error(TemplateStack.eroded(db.depth[ranked], db.mask[ranked], edge_px), values.reshape(n, s, -1),
-                            valid.reshape(n, s, -1), candidate.reshape(n, s, -1), min_coverage, robust_mm)
+                            valid.reshape(n, s, -1), candidate.reshape(n, s, -1), min_coverage, robust_mm, min_iou)
     side = 2 * reach + 1
     found = []
     for i, k in enumerate(ranked):
@@ -464,7 +490,7 @@ def truncated_depth_error(stack: TemplateStack, patches: np.ndarray, valid: np.n
 
 
 def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
-                    min_coverage: float, robust_mm: float | None = None) -> np.ndarray:
+                    min_coverage: float, robust_mm: float | None = None, min_iou: float = 0.0) -> np.ndarray:
     """Depth error over outline overlap of every template at every placement.
 
     ``rms / IoU``: rms is the depth error over the pixels both show inside the
@@ -489,7 +515,7 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     union = overlap + candidate.sum(axis=-1) - shared
     iou = shared / np.maximum(union, 1.0)
     coverage = overlap / np.maximum(stack.area[:, None], 1)
-    ok = (coverage >= min_coverage) & (iou > 0)
+    ok = (coverage >= min_coverage) & (iou > min_iou)
     return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
 
 

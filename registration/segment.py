@@ -181,7 +181,11 @@ def crop_window(shape: tuple[int, int], centre_px: tuple[int, int], half_mm: flo
 
 
 def depth_edges(heights: np.ndarray, jump_mm: float) -> np.ndarray:
-    """(H, W) bool: pixels with an 8-neighbour more than `jump_mm` higher or lower, or next to missing data."""
+    """(H, W) bool: valid pixels with a valid 8-neighbour more than `jump_mm` higher or lower.
+
+    Missing data makes no edge: labels are taken over valid pixels only, so it
+    separates them already, and an edge there would only eat into the part.
+    """
     padded = np.pad(heights, 1, constant_values=np.nan)
     rows, cols = heights.shape
     edges = np.zeros(heights.shape, bool)
@@ -195,19 +199,42 @@ def depth_edges(heights: np.ndarray, jump_mm: float) -> np.ndarray:
     return edges & np.isfinite(heights)
 
 
+def _bridges(x: tuple[bool, ...]) -> bool:
+    """Whether ``bwmorph(..., 'bridge')`` sets a 0-pixel with ring neighbours `x`.
+
+    Pratt's rules ("Digital Image Processing"), which Matlab's and Octave's lookup
+    tables encode; `x` runs counter-clockwise from east: E, NE, N, NW, W, SW, S, SE.
+    """
+    def only(*on: int) -> bool:
+        return all(x[i] == (i in on) for i in range(8))
+
+    corners_only = only(1, 3) or only(3, 5) or only(5, 7) or only(1, 7)  # two diagonal corners on one side
+    return bool(
+        (not x[2] and not x[6] and (x[3] or x[4] or x[5]) and (x[0] or x[1] or x[7]) and not corners_only)
+        or (not x[0] and not x[4] and (x[1] or x[2] or x[3]) and (x[5] or x[6] or x[7]) and not corners_only)
+        or (not x[0] and not x[6] and x[7] and (x[2] or x[3] or x[4]))
+        or (not x[0] and not x[2] and x[1] and (x[4] or x[5] or x[6]))
+        or (not x[2] and not x[4] and x[3] and (x[0] or x[6] or x[7]))
+        or (not x[4] and not x[6] and x[5] and (x[0] or x[1] or x[2])))
+
+
+# Ring offsets (row, col) in the order of `_bridges`, and the table over all 256 rings.
+_RING = ((0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1))
+_BRIDGE_TABLE = np.array([_bridges(tuple(bool(code >> i & 1) for i in range(8))) for code in range(256)])
+_RING_WEIGHTS = np.zeros((3, 3), np.int64)
+for _bit, (_dr, _dc) in enumerate(_RING):
+    _RING_WEIGHTS[1 + _dr, 1 + _dc] = 1 << _bit
+
+
 def bridge(mask: np.ndarray) -> np.ndarray:
     """Matlab's ``bwmorph(mask, 'bridge')``: set 0-pixels whose set neighbours are not connected to each other.
 
-    A 0-pixel is bridged when walking once around its 8 neighbours crosses from unset
-    to set more than once (the crossing number), and when its two opposite neighbours
-    are set with both between-pixels unset, the diagonal case.
+    Each 0-pixel's ring of 8 neighbours is read as a byte and looked up in the table of
+    Pratt's rules (`_bridges`), as Matlab does.
     """
-    padded = np.pad(mask, 1)
-    rows, cols = mask.shape
-    ring = [padded[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols]
-            for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1))]
-    crossings = sum((~ring[i] & ring[(i + 1) % 8]).astype(np.int8) for i in range(8))
-    return mask | (~mask & (crossings >= 2))
+    # correlate sums weight * value over the neighbourhood: the ring's byte at every pixel
+    code = ndimage.correlate(mask.astype(np.int64), _RING_WEIGHTS, mode="constant", cval=0)
+    return mask | (~mask & _BRIDGE_TABLE[code])
 
 
 def label_regions(heights: np.ndarray, keep: np.ndarray, jump_mm: float) -> np.ndarray:

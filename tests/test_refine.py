@@ -1,0 +1,236 @@
+"""ICP refinement (Park et al. 2010): convergence on a scanned bolt, the translation guard, the spin search."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from database.build import DatabaseConfig, build_database
+from database.render import lowest_z
+from registration.locate import LocateConfig
+from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
+from registration.refine import ModelSurface, RefineConfig, best_spin, guard_translation, refine_pose
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig
+from scanner.parts import Symmetry
+from scanner.scan import organized_points
+from scanner.scene import SceneConfig, scan_pile
+
+FLOOR_MM = 10.0
+RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip
+HEX = Symmetry(np.array([0.0, 0.0, 1.0]), order=6)
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def _rz(deg):
+    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
+
+
+def lying_pose(mesh, x, y, yaw_deg, roll_deg=0.0, tilt_deg=RESTING_TILT_DEG) -> np.ndarray:
+    """A bolt lying along yaw, turned by roll about its own axis, its lowest point on the floor."""
+    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix() @ _rz(roll_deg)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = (x, y, FLOOR_MM - lowest_z(mesh, rotation))
+    return pose
+
+
+@pytest.fixture(scope="module")
+def config(bolt):
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    return LocateConfig.for_database(database).refine
+
+
+@pytest.fixture(scope="module")
+def surface(bolt):
+    return ModelSurface(bolt.mesh, spacing_mm=0.5, seed=0)
+
+
+def _scan_points(bolt, pose):
+    """Metric points of the bolt's measured pixels in a noise-free scan of it alone in the bin."""
+    scene = scan_pile(bolt, pose[None], SceneConfig(parts=1, sensor=IVC3DConfig().noise_free()),
+                      np.random.default_rng(0))
+    seen = (scene.virtual.hit_id == 0) & scene.virtual.measured
+    return organized_points(scene.scan.heights, scene.scan.calibration)[seen]
+
+
+def _perturbed(pose, rng, turn_deg=3.0, shift_mm=0.8):
+    """`pose` tilted by `turn_deg` about an axis square to the bolt's and moved by `shift_mm` in a random direction."""
+    axis = pose[:3, 2]
+    square = np.cross(axis, rng.normal(size=3))
+    square /= np.linalg.norm(square)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    rough = pose.copy()
+    rough[:3, :3] = Rotation.from_rotvec(square * math.radians(turn_deg)).as_matrix() @ pose[:3, :3]
+    rough[:3, 3] += shift_mm * direction
+    return rough
+
+
+# -- ModelSurface ----------------------------------------------------------------------------------------------------
+def test_model_surface_samples_lie_on_the_mesh(bolt, surface):
+    import open3d as o3d
+
+    from scanner.ivc3d import raycasting_scene
+
+    assert len(surface.points) >= bolt.mesh.area / 0.25
+    distance = raycasting_scene([bolt.mesh]).compute_distance(o3d.core.Tensor(surface.points.astype(np.float32)))
+    assert distance.numpy().max() < 1e-3   # float32 raycaster
+    np.testing.assert_allclose(np.linalg.norm(surface.normals, axis=1), 1.0, atol=1e-9)
+    assert surface.radius_mm == pytest.approx(bolt.diameter_mm / 2)
+
+
+def test_model_surface_facing_keeps_the_points_facing_the_scanner(surface):
+    up = surface.facing(np.eye(3), 80.0)
+    assert (surface.normals[up] @ Z > math.cos(math.radians(80.0))).all()
+    # turned upside down, the other side faces the scanner
+    down = surface.facing(Rotation.from_euler("x", 180.0, degrees=True).as_matrix(), 80.0)
+    assert (surface.normals[down] @ Z < -math.cos(math.radians(80.0))).all()
+    assert not np.intersect1d(up, down).size
+
+
+# -- refine_pose -------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 75.0])
+def test_refine_pose_converges_from_a_perturbed_pose(bolt, config, surface, yaw):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, yaw)
+    points = _scan_points(bolt, truth)
+    rng = np.random.default_rng(int(yaw))
+    rough = _perturbed(truth, rng)
+    assert axis_error_deg(rough, truth) == pytest.approx(3.0, abs=1e-6)
+    assert translation_error_mm(rough, truth) == pytest.approx(0.8)
+    refined = refine_pose(points, rough, surface, config)
+    assert translation_error_mm(refined.pose, truth) < 0.1
+    assert axis_error_deg(refined.pose, truth) < 0.3
+    assert rotation_error_deg(refined.pose, truth, HEX) < 0.3      # the hexagon's turn too
+    assert refined.unobserved == 0 and not refined.clamped
+    assert 0.8 < refined.fitness <= 1.0
+    assert refined.rmse_mm < config.correspondence_mm[-1]
+
+
+def test_refine_pose_leaves_a_right_pose_where_it_is(bolt, config, surface):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, 30.0)
+    refined = refine_pose(_scan_points(bolt, truth), truth, surface, config)
+    assert translation_error_mm(refined.pose, truth) < 0.05
+    assert rotation_error_deg(refined.pose, truth, HEX) < 0.1
+
+
+# -- guard_translation --------------------------------------------------------------------------------------------
+@pytest.fixture
+def guard_config():
+    return RefineConfig(max_shift_mm=4.0, max_turn_deg=15.0, observed_ratio=0.02)
+
+
+def _count(weak) -> int:
+    """Directions left to the rough pose, from guard_translation's second result: their count, or the
+    directions themselves as (3, n) unit columns."""
+    return int(weak) if np.ndim(weak) == 0 else np.shape(weak)[1]
+
+
+def _moved(rough, shift=(0.0, 0.0, 0.0), turn=np.eye(3)):
+    pose = rough.copy()
+    pose[:3, :3] = turn @ rough[:3, :3]
+    pose[:3, 3] = rough[:3, 3] + np.asarray(shift)
+    return pose
+
+
+@pytest.fixture
+def rough_pose():
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("zyx", [20.0, -35.0, 50.0], degrees=True).as_matrix()
+    pose[:3, 3] = (40.0, 55.0, 18.0)
+    return pose
+
+
+def test_guard_reverts_a_sideways_shift_that_a_flat_top_does_not_observe(rough_pose, guard_config):
+    normals = np.tile(Z, (50, 1))
+    pose = _moved(rough_pose, shift=(2.0, 0.0, 0.0))
+    guarded, weak, clamped = guard_translation(rough_pose, pose, normals, guard_config)
+    np.testing.assert_allclose(guarded[:3, 3], rough_pose[:3, 3], atol=1e-12)
+    assert _count(weak) == 2 and not clamped
+    if np.ndim(weak) == 2:  # the directions themselves: the horizontal plane
+        np.testing.assert_allclose(np.asarray(weak).T @ Z, 0.0, atol=1e-12)
+
+
+def test_guard_keeps_a_vertical_shift_that_a_flat_top_observes(rough_pose, guard_config):
+    normals = np.tile(Z, (50, 1))
+    pose = _moved(rough_pose, shift=(2.0, -1.0, 0.7))
+    guarded, weak, clamped = guard_translation(rough_pose, pose, normals, guard_config)
+    np.testing.assert_allclose(guarded[:3, 3] - rough_pose[:3, 3], [0.0, 0.0, 0.7], atol=1e-12)
+    np.testing.assert_array_equal(guarded[:3, :3], pose[:3, :3])   # the rotation is ICP's
+    assert _count(weak) == 2 and not clamped
+
+
+def test_guard_keeps_every_shift_that_the_normals_observe(rough_pose, guard_config):
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(200, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    pose = _moved(rough_pose, shift=(1.0, -2.0, 0.5))
+    guarded, weak, clamped = guard_translation(rough_pose, pose, normals, guard_config)
+    np.testing.assert_allclose(guarded, pose, atol=1e-12)
+    assert _count(weak) == 0 and not clamped
+
+
+def test_guard_clamps_a_shift_over_max_shift(rough_pose, guard_config):
+    normals = np.repeat(np.eye(3), 20, axis=0)
+    pose = _moved(rough_pose, shift=(6.0, 0.0, 8.0))   # 10 mm
+    guarded, weak, clamped = guard_translation(rough_pose, pose, normals, guard_config)
+    np.testing.assert_allclose(guarded[:3, 3] - rough_pose[:3, 3], [2.4, 0.0, 3.2], atol=1e-12)
+    assert clamped and _count(weak) == 0
+
+
+def test_guard_clamps_a_turn_over_max_turn(rough_pose, guard_config):
+    normals = np.repeat(np.eye(3), 20, axis=0)
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    turn = Rotation.from_rotvec(axis * math.radians(25.0)).as_matrix()
+    guarded, _, clamped = guard_translation(rough_pose, _moved(rough_pose, turn=turn), normals, guard_config)
+    expected = Rotation.from_rotvec(axis * math.radians(15.0)).as_matrix() @ rough_pose[:3, :3]
+    np.testing.assert_allclose(guarded[:3, :3], expected, atol=1e-9)
+    assert clamped
+    # a turn within the bound is left alone
+    small = Rotation.from_rotvec(axis * math.radians(5.0)).as_matrix()
+    guarded, _, clamped = guard_translation(rough_pose, _moved(rough_pose, turn=small), normals, guard_config)
+    np.testing.assert_allclose(guarded[:3, :3], small @ rough_pose[:3, :3], atol=1e-12)
+    assert not clamped
+
+
+def test_guard_keeps_the_rough_position_without_correspondences(rough_pose, guard_config):
+    pose = _moved(rough_pose, shift=(1.0, 1.0, 1.0))
+    guarded, weak, clamped = guard_translation(rough_pose, pose, np.zeros((2, 3)), guard_config)
+    np.testing.assert_allclose(guarded[:3, 3], rough_pose[:3, 3])
+    assert _count(weak) == 3 and not clamped
+
+
+# -- best_spin --------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw, roll", [(30.0, 0.0), (75.0, 12.0), (0.0, 40.0)])
+@pytest.mark.parametrize("turn", [20.0, 22.0])
+def test_best_spin_recovers_the_turn_of_the_hex_head(bolt, config, surface, yaw, roll, turn):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, yaw, roll)
+    points = _scan_points(bolt, truth)
+    turned = truth.copy()
+    turned[:3, :3] = truth[:3, :3] @ _rz(turn)
+    assert rotation_error_deg(turned, truth, HEX) == pytest.approx(turn)
+    back = best_spin(points, turned, surface, Z, np.arange(0.0, 60.0, 5.0), config.correspondence_mm[0])
+    assert rotation_error_deg(back, truth, HEX) < 5.0
+    # only the turn about the axis changes
+    np.testing.assert_array_equal(back[:3, 3], turned[:3, 3])
+    assert axis_error_deg(back, turned) < 1e-6
+
+
+def test_best_spin_keeps_the_pose_when_no_turn_is_better(bolt, config, surface):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, 30.0)
+    points = _scan_points(bolt, truth)
+    back = best_spin(points, truth, surface, Z, np.arange(-10.0, 10.1, 2.5), config.correspondence_mm[-1])
+    np.testing.assert_allclose(back, truth, atol=1e-12)
+
+
+def test_refine_config_for_database_bounds_the_motion(config):
+    # derived from the pitch (0.5 mm) and the sampling step (10 degrees)
+    assert config.correspondence_mm == (2.0, 1.0, 0.5)
+    assert config.max_shift_mm == pytest.approx(4.0)
+    assert config.max_turn_deg == pytest.approx(30.0)
+    assert replace(config, max_shift_mm=1.0).max_shift_mm == 1.0

@@ -1,0 +1,413 @@
+"""Rough pose by masked NCC and depth error (thesis §3.3): each step on small seeded arrays, then whole scans."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from database.build import DatabaseConfig, build_database
+from database.render import lowest_z
+from registration.locate import LocateConfig
+from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
+from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
+                                fine_search, masked_ncc, placement_error, placement_hypothesis, pool, rough_poses,
+                                shifted_patches, template_pose, truncated_depth_error)
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig
+from scanner.scene import SceneConfig, scan_pile
+from scanner.spikes import SpikeConfig, remove_spikes
+
+FLOOR_MM = 10.0
+
+
+# -- masked_ncc ---------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def random_case():
+    """A 9 x 11 template with a ragged mask over a 20 x 25 scan, heights in the scanner's range."""
+    rng = np.random.default_rng(7)
+    h, w = 9, 11
+    depth = rng.normal(5.0, 2.0, (h, w))
+    mask = rng.random((h, w)) < 0.7
+    image = 15.0 + rng.normal(0.0, 1.5, (20, 25))
+    corners = np.array([(i, j) for i in range(20 - h + 1) for j in range(25 - w + 1)])
+    return depth, mask, image, corners
+
+
+def test_masked_ncc_equals_opencv_masked_tm_ccoeff_normed(random_case):
+    depth, mask, image, corners = random_case
+    h, w = depth.shape
+    patches, valid = shifted_patches(image, np.ones(image.shape, bool), (h, w), corners)
+    ncc, overlap, _ = masked_ncc(TemplateStack.of(depth[None], mask[None]), patches, valid)
+    reference = cv2.matchTemplate(image.astype(np.float32), depth.astype(np.float32), cv2.TM_CCOEFF_NORMED,
+                                  mask=mask.astype(np.float32))
+    assert ncc.shape == (1, len(corners))
+    np.testing.assert_allclose(ncc.reshape(reference.shape), reference, atol=1e-4)
+    assert (overlap == mask.sum()).all()
+
+
+def test_masked_ncc_rms_is_the_depth_error_without_its_offset(random_case):
+    depth, mask, image, corners = random_case
+    h, w = depth.shape
+    patches, valid = shifted_patches(image, np.ones(image.shape, bool), (h, w), corners)
+    _, _, rms = masked_ncc(TemplateStack.of(depth[None], mask[None]), patches, valid)
+    by_hand = []
+    for r, c in corners:
+        d = image[r:r + h, c:c + w][mask] - depth[mask]
+        by_hand.append(math.sqrt(np.mean((d - d.mean()) ** 2)))
+    np.testing.assert_allclose(rms[0], by_hand, rtol=1e-4, atol=1e-5)
+
+
+def test_masked_ncc_of_a_template_against_itself_shifted_in_height():
+    rng = np.random.default_rng(8)
+    depth = rng.normal(3.0, 1.0, (7, 7))
+    mask = np.ones((7, 7), bool)
+    patch = (depth + 12.5).reshape(1, -1)   # the same shape, 12.5 mm higher
+    ncc, overlap, rms = masked_ncc(TemplateStack.of(depth[None], mask[None]), patch, np.ones_like(patch, bool))
+    assert ncc[0, 0] == pytest.approx(1.0, abs=1e-5)
+    assert rms[0, 0] == pytest.approx(0.0, abs=1e-3)
+    assert overlap[0, 0] == 49
+
+
+def test_masked_ncc_ignores_invalid_scan_pixels():
+    rng = np.random.default_rng(9)
+    depth = rng.normal(3.0, 1.0, (6, 6))
+    mask = np.ones((6, 6), bool)
+    scan = depth + rng.normal(0.0, 0.1, depth.shape)
+    valid = rng.random(depth.shape) < 0.7
+    garbage = np.where(valid, scan, 1e4)   # what lies under invalid pixels must not count
+    ncc, overlap, rms = masked_ncc(TemplateStack.of(depth[None], mask[None]), garbage.reshape(1, -1),
+                                   valid.reshape(1, -1))
+    m = valid
+    d = scan[m] - depth[m]
+    assert overlap[0, 0] == m.sum()
+    assert ncc[0, 0] == pytest.approx(np.corrcoef(scan[m], depth[m])[0, 1], abs=1e-4)
+    assert rms[0, 0] == pytest.approx(math.sqrt(np.mean((d - d.mean()) ** 2)), abs=1e-4)
+
+
+def test_masked_ncc_is_undefined_on_small_overlaps_and_flat_patches():
+    depth = np.arange(25.0).reshape(5, 5)
+    mask = np.ones((5, 5), bool)
+    stack = TemplateStack.of(depth[None], mask[None])
+    flat = np.full((1, 25), 10.0)
+    ncc, _, rms = masked_ncc(stack, flat, np.ones_like(flat, bool))
+    assert ncc[0, 0] == -1.0 and np.isinf(rms[0, 0])
+    few = np.zeros((1, 25), bool)
+    few[0, :7] = True   # 7 < MIN_OVERLAP_PX
+    ncc, overlap, rms = masked_ncc(stack, depth.reshape(1, -1), few)
+    assert overlap[0, 0] == 7 and ncc[0, 0] == -1.0 and np.isinf(rms[0, 0])
+
+
+def test_shared_and_per_template_patches_give_the_same_numbers():
+    rng = np.random.default_rng(10)
+    k, s, shape = 3, 12, (6, 8)
+    depth = rng.normal(4.0, 1.5, (k, *shape))
+    mask = rng.random((k, *shape)) < 0.75
+    stack = TemplateStack.of(depth, mask)
+    p = shape[0] * shape[1]
+    patches = 20.0 + rng.normal(0.0, 1.0, (s, p))
+    valid = rng.random((s, p)) < 0.85
+    extra = rng.random((s, p)) < 0.5
+    shared = masked_ncc(stack, patches, valid, extra=extra)
+    own = masked_ncc(stack, np.broadcast_to(patches, (k, s, p)).copy(), np.broadcast_to(valid, (k, s, p)).copy(),
+                     extra=np.broadcast_to(extra, (k, s, p)).copy())
+    for a, b in zip(shared, own):
+        assert a.shape == (k, s)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    # extra overlap: template mask pixels in `extra`, counted by hand
+    np.testing.assert_array_equal(shared[3], mask.reshape(k, -1).astype(int) @ extra.T.astype(int))
+
+
+# -- truncated_depth_error --------------------------------------------------------------------------------------------
+def _small_residuals():
+    rng = np.random.default_rng(12)
+    k, s, shape = 2, 5, (8, 8)
+    depth = rng.normal(4.0, 1.5, (k, *shape))
+    mask = np.zeros((k, *shape), bool)
+    mask[:, 1:7, 1:7] = True
+    stack = TemplateStack.of(depth, mask)
+    offsets = rng.uniform(5.0, 15.0, (k, s, 1))
+    patches = depth.reshape(k, 1, -1) + offsets + rng.normal(0.0, 0.1, (k, s, 64))
+    valid = np.ones(patches.shape, bool)
+    return stack, patches, valid, mask
+
+
+def test_truncated_depth_error_equals_the_rms_without_outliers():
+    stack, patches, valid, _ = _small_residuals()
+    robust = truncated_depth_error(stack, patches, valid, limit_mm=2.0)
+    _, _, rms = masked_ncc(stack, patches, valid)
+    assert robust.shape == rms.shape == (2, 5)
+    np.testing.assert_allclose(robust, rms, rtol=1e-3, atol=1e-4)
+    assert (rms > 0.05).all() and (rms < 0.2).all()
+
+
+def test_truncated_depth_error_caps_a_single_huge_outlier():
+    stack, patches, valid, mask = _small_residuals()
+    clean = truncated_depth_error(stack, patches, valid, limit_mm=2.0)
+    inside = np.flatnonzero(mask[0].ravel())[0]
+    spiked = patches.copy()
+    spiked[0, 0, inside] += 100.0
+    limit = 2.0
+    robust = truncated_depth_error(stack, spiked, valid, limit_mm=limit)
+    _, _, plain = masked_ncc(stack, spiked, valid)
+    n = mask[0].sum()
+    # the outlier counts as limit^2 instead of 100^2
+    capped = math.sqrt(((n - 1) * clean[0, 0] ** 2 + limit**2) / n)
+    assert robust[0, 0] == pytest.approx(capped, rel=0.05)
+    assert plain[0, 0] > 10 * robust[0, 0]
+    # the other placements are untouched
+    np.testing.assert_allclose(robust[0, 1:], clean[0, 1:], rtol=1e-5)
+    np.testing.assert_allclose(robust[1], clean[1], rtol=1e-5)
+
+
+def test_truncated_depth_error_ignores_invalid_pixels():
+    stack, patches, valid, mask = _small_residuals()
+    clean = truncated_depth_error(stack, patches, valid, limit_mm=2.0)
+    spoiled, holes = patches.copy(), valid.copy()
+    inside = np.flatnonzero(mask[1].ravel())[:3]
+    spoiled[1, 2, inside] = 1e4
+    holes[1, 2, inside] = False
+    robust = truncated_depth_error(stack, spoiled, holes, limit_mm=2.0)
+    assert robust[1, 2] == pytest.approx(clean[1, 2], rel=0.2)
+
+
+# -- pool -----------------------------------------------------------------------------------------------------------------
+def test_pool_of_a_constant_block_is_the_constant():
+    stack = np.full((2, 8, 8), 3.0)
+    pooled, valid = pool(stack, np.ones(stack.shape, bool), 4)
+    assert pooled.shape == (2, 2, 2)
+    np.testing.assert_array_equal(pooled, 3.0)
+    assert valid.all()
+
+
+def test_pool_drops_rows_and_columns_beyond_a_whole_block():
+    pooled, valid = pool(np.ones((9, 10)), np.ones((9, 10), bool), 4)
+    assert pooled.shape == valid.shape == (2, 2)
+
+
+def test_pool_takes_the_median_of_the_valid_pixels():
+    values = np.zeros((4, 4))
+    values.flat[:4] = [1.0, 2.0, 3.0, 100.0]
+    mask = np.zeros((4, 4), bool)
+    mask.flat[:4] = True
+    pooled, valid = pool(values, mask, 4)
+    assert valid[0, 0] and pooled[0, 0] == pytest.approx(2.5)
+
+
+def test_pool_respects_the_share_rule():
+    values = np.full((4, 8), 7.0)
+    mask = np.zeros((4, 8), bool)
+    mask[0, :4] = True        # left block: 4 of 16 valid, a quarter
+    mask[0, 4:7] = True       # right block: 3 of 16
+    pooled, valid = pool(values, mask, 4, share=0.25)
+    np.testing.assert_array_equal(valid, [[True, False]])
+    np.testing.assert_array_equal(pooled, [[7.0, 0.0]])
+    # a template's inner mask needs most of a block
+    _, strict = pool(values, mask, 4, share=0.75)
+    assert not strict.any()
+
+
+def test_pool_by_one_is_the_identity():
+    values = np.arange(12.0).reshape(3, 4)
+    mask = values > 3
+    pooled, valid = pool(values, mask, 1)
+    assert pooled is values and valid is mask
+
+
+# -- SearchWindow ------------------------------------------------------------------------------------------------------
+def test_search_window_past_the_border_is_invalid():
+    heights = np.arange(100.0).reshape(10, 10)
+    valid = np.ones((10, 10), bool)
+    candidate = np.zeros((10, 10), bool)
+    candidate[0:2, 0:2] = True                       # centre (0.5, 0.5) -> rounds to (0, 0)
+    window = SearchWindow.around(heights, valid, candidate, (5, 5), (2, 2))
+    assert (window.top, window.left) == (-4, -4)
+    assert window.heights.shape == (9, 9)
+    np.testing.assert_array_equal(window.valid[:4], False)
+    np.testing.assert_array_equal(window.valid[:, :4], False)
+    np.testing.assert_array_equal(window.heights[4:, 4:], heights[:5, :5])
+    assert window.candidate.sum() == 4 and window.candidate[4:6, 4:6].all()
+
+
+# -- distinct ----------------------------------------------------------------------------------------------------------------
+def _rx(deg):
+    return Rotation.from_euler("x", deg, degrees=True).as_matrix()
+
+
+def test_distinct_drops_a_placement_close_to_a_better_one():
+    rotations = np.array([np.eye(3), _rx(5.0), _rx(30.0), _rx(33.0), _rx(60.0)])
+    placements = [(k, np.array([float(k), 0.0])) for k in (0, 1, 2, 3, 4)]
+    chosen = distinct(placements, rotations, rotation_error_deg, RoughConfig(distinct_deg=10.0, top_k=6))
+    assert [k for k, _ in chosen] == [0, 2, 4]
+    np.testing.assert_array_equal(chosen[1][1], [2.0, 0.0])   # corners travel with their templates
+
+
+def test_distinct_keeps_order_and_stops_at_top_k():
+    rotations = np.array([_rx(a) for a in (0.0, 20.0, 40.0, 60.0)])
+    placements = [(k, np.zeros(2)) for k in (3, 1, 2, 0)]
+    config = RoughConfig(distinct_deg=10.0, top_k=2)
+    assert [k for k, _ in distinct(placements, rotations, rotation_error_deg, config)] == [3, 1]
+    # without a distance every placement is distinct
+    assert [k for k, _ in distinct(placements, rotations, None, RoughConfig(top_k=6))] == [3, 1, 2, 0]
+
+
+# -- with a database ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def database(bolt):
+    return build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                          part_name=bolt.name)
+
+
+@pytest.fixture(scope="module")
+def index(database):
+    return TemplateIndex.build(database, LocateConfig.for_database(database).rough.coarse_factor)
+
+
+def test_template_pose_places_the_origin_over_the_peak(database):
+    calibration = Calibration(profile_distance_mm=1.0)   # rows 1 mm apart, columns 0.5 mm: no swap goes unseen
+    k = 116
+    pose = template_pose(database, k, (12.25, 40.5), 10.0, calibration)
+    np.testing.assert_array_equal(pose[:3, :3], database.rotations[k])
+    np.testing.assert_allclose(pose[:3, 3], [40.5 * 0.5, 12.25 * 1.0, 10.0 + database.origin_z[k]])
+    np.testing.assert_array_equal(pose[3], [0.0, 0.0, 0.0, 1.0])
+
+
+def test_template_index_pools_the_templates(database, index):
+    f = index.factor
+    h, w = database.template_shape
+    assert index.coarse_shape == (h // f, w // f)
+    assert len(index.coarse) == len(database)
+    # pooled inner pixels lie inside the pooled outline
+    inner, outline = index.coarse.weights[0] > 0, index.coarse.outline > 0
+    assert not (inner & ~outline).any()
+    np.testing.assert_array_equal(index.coarse.area, outline.sum(axis=1))
+
+
+def _grid_rotation(database, x_deg, z_deg) -> int:
+    """Index of the database template Rz(z) Rx(x) (the thesis's grid)."""
+    target = Rotation.from_euler("ZX", [z_deg, x_deg], degrees=True).as_matrix()
+    errors = np.linalg.norm(database.rotations - target, axis=(1, 2))
+    k = int(np.argmin(errors))
+    assert errors[k] < 1e-9
+    return k
+
+
+def _scan_at_grid_pose(bolt, database, k, sensor, seed):
+    """A bolt at template k's rotation, resting on the floor, its origin over pixel (100, 96)."""
+    rotation = database.rotations[k]
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = (96 * 0.5, 100 * 0.5, FLOOR_MM - lowest_z(bolt.mesh, rotation))
+    scene = scan_pile(bolt, pose[None], SceneConfig(parts=1, sensor=sensor), np.random.default_rng(seed))
+    calibration = scene.scan.calibration
+    heights = remove_spikes(scene.scan.heights, calibration.z_scale_mm, SpikeConfig()).heights
+    valid = np.isfinite(heights)
+    candidate = (scene.virtual.hit_id == 0) & scene.virtual.measured & valid
+    return pose, heights, valid, candidate, calibration
+
+
+GRID_POSES = [(80.0, 30.0), (90.0, 120.0), (60.0, 0.0), (30.0, 50.0), (100.0, 170.0), (120.0, 60.0)]
+
+
+@pytest.mark.parametrize("x_deg, z_deg", GRID_POSES)
+def test_rough_poses_find_a_bolt_at_a_grid_pose(bolt, database, index, x_deg, z_deg):
+    k = _grid_rotation(database, x_deg, z_deg)
+    pose, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
+    config = LocateConfig.for_database(database).rough
+    hypotheses = rough_poses(heights, valid, candidate, index, calibration, config,
+                             distance=lambda a, b: rotation_error_deg(a, b, database.symmetry))
+    assert 1 <= len(hypotheses) <= config.top_k
+    best = hypotheses[0]
+    assert axis_error_deg(best.pose, pose) < 5.0
+    assert translation_error_mm(best.pose, pose) < 1.0
+    assert -1.0 <= best.score <= 1.0
+    # the hypotheses are distinct orientations
+    for i, a in enumerate(hypotheses):
+        for b in hypotheses[i + 1:]:
+            assert rotation_error_deg(a.pose, b.pose, database.symmetry) >= config.distinct_deg - 1e-6
+
+
+def test_coarse_search_ranks_the_right_template(bolt, database, index):
+    k = _grid_rotation(database, 80.0, 30.0)
+    _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
+    config = LocateConfig.for_database(database).rough
+    f = index.factor
+    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
+             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
+    ranked, corners = coarse_search(index, window, reach, config)
+    assert len(ranked) == len(corners) <= config.refine_count
+    close = [rotation_error_deg(database.rotations[j], database.rotations[k], database.symmetry) <= 10.0 + 1e-6
+             for j in ranked[:3]]
+    assert any(close)
+    assert (corners % f == 0).all()
+
+
+def test_fine_search_and_placement_hypothesis_put_the_template_on_the_bolt(bolt, database):
+    k = _grid_rotation(database, 80.0, 30.0)
+    pose, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
+    config = LocateConfig.for_database(database).rough
+    h, w = database.template_shape
+    reach = (16, 16)
+    window = SearchWindow.around(heights, valid, candidate, (h, w), reach)
+    # the bolt's origin is over scan pixel (100, 96): the template's centre pixel belongs there
+    truth = np.array([100 - h // 2 - window.top, 96 - w // 2 - window.left])
+    found = fine_search(database, window, np.array([k]), (truth + (2, -1))[None], 2, config.min_coverage,
+                        robust_mm=config.robust_mm)
+    assert [j for j, _ in found] == [k]
+    corner = found[0][1]
+    assert np.abs(corner - truth).max() <= 0.5
+    hypothesis = placement_hypothesis(database, window, k, corner, calibration)
+    assert hypothesis.template == k
+    assert hypothesis.score > 0.5
+    assert translation_error_mm(hypothesis.pose, pose) < 0.5
+    np.testing.assert_allclose(hypothesis.peak_px, (window.top + corner[0] + h // 2, window.left + corner[1] + w // 2))
+
+
+def test_rough_poses_find_a_bolt_on_a_noise_free_scan(bolt, database, index):
+    k = _grid_rotation(database, 80.0, 30.0)
+    pose, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig().noise_free(),
+                                                                      seed=4)
+    config = LocateConfig.for_database(database).rough
+    best = rough_poses(heights, valid, candidate, index, calibration, config,
+                       distance=lambda a, b: rotation_error_deg(a, b, database.symmetry))[0]
+    assert axis_error_deg(best.pose, pose) < 5.0
+    assert translation_error_mm(best.pose, pose) < 1.0
+
+
+def _flat_against_fitting():
+    """Two templates on 10 x 10 px, a flat disc and a dome, and two placements of each: on flat floor that the
+    candidate part reaches into by three pixels at the disc's rim, and on the part itself."""
+    rows, cols = np.indices((10, 10))
+    disc = (rows - 4.5) ** 2 + (cols - 4.5) ** 2 <= 16
+    flat = np.where(disc, 5.0, 0.0)
+    dome = np.where(disc, 5.0 - 0.2 * ((rows - 4.5) ** 2 + (cols - 4.5) ** 2), 0.0)
+    stack = TemplateStack.of(np.stack([flat, dome]), np.stack([disc, disc]))
+    rng = np.random.default_rng(13)
+    on_part = np.where(disc, dome + FLOOR_MM + rng.normal(0.0, 0.1, dome.shape), FLOOR_MM)
+    floor = np.full((10, 10), FLOOR_MM)
+    rim = np.zeros((10, 10), bool)
+    rim[1, 3:6] = True
+    assert (rim <= disc).all()
+    patches = np.broadcast_to(np.stack([floor.ravel(), on_part.ravel()]), (2, 2, 100)).copy()   # (K, S, P)
+    valid = np.ones(patches.shape, bool)
+    candidate = np.broadcast_to(np.stack([rim.ravel(), disc.ravel()]), (2, 2, 100)).copy()
+    return stack, patches, valid, candidate
+
+
+def test_placement_error_prefers_the_template_that_fits_the_candidate():
+    stack, patches, valid, candidate = _flat_against_fitting()
+    error = placement_error(stack, patches, valid, candidate, min_coverage=0.4)
+    assert error[1, 1] < error[0, 0]          # the dome on the part beats the flat disc on the floor
+    assert np.isinf(error[0, 0])              # a flat patch says nothing (masked_ncc's guard)
+
+
+def test_robust_placement_error_prefers_the_template_that_fits_the_candidate():
+    stack, patches, valid, candidate = _flat_against_fitting()
+    # a flat template on a flat floor beside the candidate fits perfectly: the overlap bound rules it out
+    error = placement_error(stack, patches, valid, candidate, min_coverage=0.4, robust_mm=2.0,
+                            min_iou=RoughConfig().min_iou)
+    assert error[1, 1] < error[0, 0]

@@ -1,0 +1,492 @@
+"""Segmentation of the topmost part (thesis §3.4): each step on hand-made arrays, then whole scans."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from skimage import measure
+
+from database.build import DatabaseConfig, build_database
+from database.render import lowest_z
+from registration.locate import LocateConfig
+from registration.segment import (SegmentConfig, algorithm_one, algorithm_two, bridge, crop_window, cut_below,
+                                  depth_edges, label_regions, oversized_tops, reclaim_edges, segment_topmost)
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
+from scanner.scene import SceneConfig, scan_pile
+
+FLOOR_MM = 10.0  # the default bin's floor
+RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip: the head a little up
+
+
+# -- reference: Matlab's bwmorph(bw, 'bridge') ---------------------------------------------------------------------
+def matlab_bridge(mask: np.ndarray) -> np.ndarray:
+    """bwmorph(mask, 'bridge') by the rules of Pratt's "Digital Image Processing" that Matlab's and
+    Octave's lookup tables encode (119 of the 256 neighbourhoods of a 0-pixel set it).
+
+    Neighbours, counter-clockwise from east: x0 E, x1 NE, x2 N, x3 NW, x4 W, x5 SW, x6 S, x7 SE.
+    """
+    padded = np.pad(mask.astype(bool), 1)
+    out = mask.astype(bool).copy()
+    for r, c in zip(*np.nonzero(~out)):
+        n = padded[r:r + 3, c:c + 3]
+        x = [n[1, 2], n[0, 2], n[0, 1], n[0, 0], n[1, 0], n[2, 0], n[2, 1], n[2, 2]]
+
+        def only(*on):
+            return all(x[i] == (i in on) for i in range(8))
+
+        # two diagonal corners on one side, nothing else: not bridged
+        corners_only = only(1, 3) or only(3, 5) or only(5, 7) or only(1, 7)
+        out[r, c] = bool(
+            (not x[2] and not x[6] and (x[3] or x[4] or x[5]) and (x[0] or x[1] or x[7]) and not corners_only)
+            or (not x[0] and not x[4] and (x[1] or x[2] or x[3]) and (x[5] or x[6] or x[7]) and not corners_only)
+            or (not x[0] and not x[6] and x[7] and (x[2] or x[3] or x[4]))
+            or (not x[0] and not x[2] and x[1] and (x[4] or x[5] or x[6]))
+            or (not x[2] and not x[4] and x[3] and (x[0] or x[6] or x[7]))
+            or (not x[4] and not x[6] and x[5] and (x[0] or x[1] or x[2])))
+    return out
+
+
+def _neighbourhoods() -> list[np.ndarray]:
+    """All 256 3 x 3 masks with an unset centre."""
+    ring = [(1, 2), (0, 2), (0, 1), (0, 0), (1, 0), (2, 0), (2, 1), (2, 2)]
+    masks = []
+    for bits in range(256):
+        m = np.zeros((3, 3), bool)
+        for i, (r, c) in enumerate(ring):
+            m[r, c] = bool(bits >> i & 1)
+        masks.append(m)
+    return masks
+
+
+def test_reference_bridge_sets_119_neighbourhoods():
+    # the count Octave's bwmorph test asserts for the same table
+    assert sum(matlab_bridge(m)[1, 1] for m in _neighbourhoods()) == 119
+
+
+# -- bridge ----------------------------------------------------------------------------------------------------------
+def test_bridge_joins_two_diagonal_pixels_across_a_gap():
+    mask = np.zeros((5, 5), bool)
+    mask[1, 1] = mask[3, 3] = True
+    assert measure.label(mask, connectivity=2).max() == 2
+    bridged = bridge(mask)
+    assert bridged[2, 2]
+    assert measure.label(bridged, connectivity=2).max() == 1
+    assert bridged.sum() == 3  # nothing but the gap is set
+
+
+def test_bridge_joins_two_pixels_across_a_straight_gap():
+    mask = np.zeros((5, 5), bool)
+    mask[2, 1] = mask[2, 3] = True
+    bridged = bridge(mask)
+    assert bridged[2, 2]
+    assert measure.label(bridged, connectivity=2).max() == 1
+    assert not bridged[:, 0].any() and not bridged[:, 4].any()
+
+
+def test_bridge_matches_the_matlab_documentation_example():
+    mask = np.array([[1, 0, 0], [1, 0, 1], [0, 0, 1]], bool)
+    np.testing.assert_array_equal(bridge(mask), np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]], bool))
+
+
+def test_bridge_does_not_set_a_pixel_with_one_neighbour():
+    for r, c in [(0, 0), (0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1), (2, 2)]:
+        mask = np.zeros((3, 3), bool)
+        mask[r, c] = True
+        np.testing.assert_array_equal(bridge(mask), mask)
+
+
+def test_bridge_keeps_set_pixels_and_leaves_solid_blocks_alone():
+    mask = np.zeros((8, 8), bool)
+    mask[2:6, 2:6] = True
+    np.testing.assert_array_equal(bridge(mask), mask)
+    rng = np.random.default_rng(0)
+    random = rng.random((20, 20)) < 0.3
+    assert (bridge(random) >= random).all()
+
+
+def test_bridge_does_not_set_a_pixel_whose_neighbours_already_touch():
+    # N and E touch diagonally: nothing to bridge (Matlab leaves the centre unset)
+    corner = np.array([[0, 1, 0], [0, 0, 1], [0, 0, 0]], bool)
+    np.testing.assert_array_equal(bridge(corner), matlab_bridge(corner))
+    np.testing.assert_array_equal(bridge(corner), corner)
+    # Matlab's exceptions: two pixels across a straight gap, or two corners on one side, are joined
+    # along the line between them only
+    straight = np.array([[0, 0, 0], [1, 0, 1], [0, 0, 0]], bool)
+    np.testing.assert_array_equal(bridge(straight), np.array([[0, 0, 0], [1, 1, 1], [0, 0, 0]], bool))
+    corners = np.array([[1, 0, 1], [0, 0, 0], [0, 0, 0]], bool)
+    np.testing.assert_array_equal(bridge(corners), np.array([[1, 1, 1], [0, 0, 0], [0, 0, 0]], bool))
+
+
+def test_bridge_equals_matlab_bwmorph_bridge():
+    for m in _neighbourhoods():
+        np.testing.assert_array_equal(bridge(m), matlab_bridge(m), err_msg=str(m.astype(int)))
+    rng = np.random.default_rng(1)
+    random = rng.random((30, 30)) < 0.3
+    np.testing.assert_array_equal(bridge(random), matlab_bridge(random))
+
+
+# -- depth_edges, label_regions -----------------------------------------------------------------------------------------
+def _expected_edges(heights: np.ndarray, jump: float, missing_counts: bool) -> np.ndarray:
+    """Edges written out pixel by pixel: a valid pixel with an 8-neighbour (inside the image) more than `jump`
+    away, or (if `missing_counts`) a missing 8-neighbour."""
+    rows, cols = heights.shape
+    out = np.zeros(heights.shape, bool)
+    for r in range(rows):
+        for c in range(cols):
+            if not np.isfinite(heights[r, c]):
+                continue
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr, cc = r + dr, c + dc
+                    if (dr, dc) == (0, 0) or not (0 <= rr < rows and 0 <= cc < cols):
+                        continue
+                    other = heights[rr, cc]
+                    if np.isfinite(other) and abs(heights[r, c] - other) > jump:
+                        out[r, c] = True
+                    if missing_counts and not np.isfinite(other):
+                        out[r, c] = True
+    return out
+
+
+def test_depth_edges_mark_exactly_the_pixels_beside_a_height_step():
+    heights = np.full((8, 10), 5.0)
+    heights[:, 5:] = 7.0         # a 2 mm step: edge at jump 1
+    heights[:, 8:] = 7.5         # a 0.5 mm step: no edge
+    heights[6, 1] = 5.9          # a 0.9 mm bump: no edge
+    edges = depth_edges(heights, 1.0)
+    expected = np.zeros(heights.shape, bool)
+    expected[:, 4:6] = True
+    np.testing.assert_array_equal(edges, expected)
+    np.testing.assert_array_equal(edges, _expected_edges(heights, 1.0, missing_counts=False))
+    # a step equal to the jump is not an edge (strictly more than jump_mm)
+    assert not depth_edges(heights, 2.0).any()
+
+
+def test_depth_edges_never_mark_missing_pixels():
+    heights = np.full((6, 6), 5.0)
+    heights[2:4, 2:4] = np.nan
+    heights[0, :] = 20.0
+    edges = depth_edges(heights, 1.0)
+    assert not edges[~np.isfinite(heights)].any()
+    assert edges[0].all() and edges[1].all()
+
+
+def test_missing_data_makes_no_depth_edge():
+    # labels are taken over valid pixels only, so a hole separates them without edges eating into the part
+    heights = np.full((8, 8), 5.0)
+    heights[3, 4] = np.nan
+    assert not depth_edges(heights, 1.0).any()
+    heights[6, 6] = 9.0  # a step next to the hole's neighbours still is one
+    edges = depth_edges(heights, 1.0)
+    expected = np.zeros(heights.shape, bool)
+    expected[5:8, 5:8] = True
+    np.testing.assert_array_equal(edges, expected)
+
+
+def test_label_regions_split_two_touching_boxes_of_different_height():
+    heights = np.full((20, 30), 5.0)
+    heights[:, 15:] = 8.0
+    labels = label_regions(heights, np.ones(heights.shape, bool), 1.0)
+    assert labels.max() == 2
+    left, right = np.unique(labels[:, :12]), np.unique(labels[:, 18:])
+    assert len(left) == 1 and len(right) == 1 and left[0] != right[0] and 0 not in (left[0], right[0])
+    # the step's pixels (edges, dilated) belong to neither
+    assert (labels[:, 13:17] == 0).all()
+    # a step below the jump does not split them
+    assert label_regions(heights, np.ones(heights.shape, bool), 3.5).max() == 1
+
+
+def test_label_regions_leave_out_pixels_not_kept():
+    heights = np.full((10, 10), 5.0)
+    keep = np.ones(heights.shape, bool)
+    keep[:, 5] = False
+    labels = label_regions(heights, keep, 1.0)
+    assert (labels[~keep] == 0).all()
+    assert labels.max() == 2
+
+
+# -- cut_below, crop_window ---------------------------------------------------------------------------------------------
+def test_cut_below_keeps_valid_pixels_within_the_depth_of_the_top():
+    heights = np.array([[30.0, 25.0, 20.0], [np.nan, 20.01, 19.99], [10.0, 29.0, np.nan]])
+    keep = cut_below(heights, 30.0, 10.0)
+    np.testing.assert_array_equal(keep, [[True, True, False], [False, True, False], [False, True, False]])
+
+
+def test_crop_window_in_the_middle():
+    calibration = Calibration()  # 0.5 mm both ways
+    window = crop_window((40, 50), (20, 25), 2.0, calibration)
+    assert window == (slice(16, 25), slice(21, 30))
+
+
+def test_crop_window_clips_at_the_borders():
+    calibration = Calibration()
+    assert crop_window((10, 12), (1, 10), 1.0, calibration) == (slice(0, 4), slice(8, 12))
+    assert crop_window((10, 12), (9, 0), 1.0, calibration) == (slice(7, 10), slice(0, 3))
+
+
+def test_crop_window_takes_rows_from_y_and_columns_from_x():
+    calibration = Calibration(profile_distance_mm=1.0)  # rows 1 mm apart, columns 0.5 mm
+    assert calibration.y_pitch_mm == pytest.approx(1.0)
+    # half 1.2 mm: ceil(1.2) = 2 rows, ceil(2.4) = 3 columns
+    assert crop_window((20, 20), (10, 10), 1.2, calibration) == (slice(8, 13), slice(7, 14))
+
+
+# -- SegmentConfig.for_part ---------------------------------------------------------------------------------------
+def test_segment_config_for_part_derives_its_thresholds():
+    calibration = Calibration(profile_distance_mm=1.0)  # the coarser pitch, 1 mm, sets the jump
+    config = SegmentConfig.for_part(24.0, np.array([500, 800, 1000]), calibration)
+    assert config.cut_depth_mm == config.window_half_mm == 24.0
+    assert config.edge_jump_mm == pytest.approx(math.tan(math.radians(75.0)))
+    assert config.fine_edge_jump_mm == pytest.approx(config.edge_jump_mm / 2)
+    assert (config.min_area_px, config.max_area_px, config.fragment_area_px) == (200, 1100, 50)
+    assert config.join_distance_mm == 12.0
+    assert config.max_top_extent_mm == pytest.approx(26.4)
+
+
+# -- oversized_tops ---------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def box_config():
+    """The thresholds of a part 27 mm across: tops wider than 30 mm are set aside."""
+    return SegmentConfig(cut_depth_mm=27.0, window_half_mm=27.0, edge_jump_mm=1.87, fine_edge_jump_mm=0.93,
+                         min_area_px=200, max_area_px=1000, fragment_area_px=50, join_distance_mm=13.5,
+                         max_top_extent_mm=30.0)
+
+
+def test_oversized_tops_set_aside_a_rim_higher_than_a_small_box(box_config):
+    calibration = Calibration()
+    heights = np.full(calibration.shape, FLOOR_MM)
+    rim = np.zeros(calibration.shape, bool)
+    rim[:16], rim[-16:], rim[:, :16], rim[:, -16:] = True, True, True, True   # 8 mm wide
+    heights[rim] = 45.0
+    box = np.zeros(calibration.shape, bool)
+    box[90:110, 90:110] = True     # 10 x 10 mm, a part's size
+    heights[box] = 20.0
+    aside = oversized_tops(heights, calibration, box_config)
+    assert not (aside & ~rim).any()      # neither the box nor the floor
+    assert (aside & rim).sum() >= 0.75 * rim.sum()  # all but the edge along its inside
+
+
+def test_oversized_tops_set_aside_an_empty_flat_floor_entirely(box_config):
+    calibration = Calibration()
+    rng = np.random.default_rng(2)
+    heights = FLOOR_MM + rng.normal(0.0, 0.02, calibration.shape)
+    aside = oversized_tops(heights, calibration, box_config)
+    assert aside.all()
+
+
+def test_oversized_tops_keep_a_part_sized_box(box_config):
+    calibration = Calibration()
+    heights = np.full(calibration.shape, FLOOR_MM)
+    heights[60:92, 60:92] = 25.0   # 16 x 16 mm: a diagonal of 22.6 mm
+    aside = oversized_tops(heights, calibration, box_config)
+    assert not aside.any()
+
+
+def test_oversized_tops_set_aside_a_wide_top_but_stop_at_the_part_below(box_config):
+    calibration = Calibration()
+    heights = np.full(calibration.shape, FLOOR_MM)
+    plate = np.zeros(calibration.shape, bool)
+    plate[20:50, 20:120] = True   # 15 x 50 mm plate: too wide for a part
+    heights[plate] = 30.0
+    heights[120:150, 120:150] = 22.0  # a part-sized box lower down
+    aside = oversized_tops(heights, calibration, box_config)
+    assert (aside & plate).sum() >= 0.75 * plate.sum()
+    assert not (aside & ~plate).any()
+
+
+# -- algorithm_one ------------------------------------------------------------------------------------------------------
+def _two_labels():
+    labels = np.zeros((30, 30), int)
+    heights = np.full((30, 30), np.nan)
+    labels[2:12, 2:12] = 1            # 100 px, low
+    heights[2:12, 2:12] = 5.0
+    labels[15:20, 15:25] = 2          # 50 px, highest
+    heights[15:20, 15:25] = 9.0
+    return labels, heights
+
+
+def _areas(min_area: int, max_area: int) -> SegmentConfig:
+    return SegmentConfig(cut_depth_mm=10.0, window_half_mm=10.0, edge_jump_mm=1.0, fine_edge_jump_mm=0.5,
+                         min_area_px=min_area, max_area_px=max_area, fragment_area_px=5, join_distance_mm=5.0)
+
+
+def test_algorithm_one_returns_the_highest_label_of_a_parts_area():
+    labels, heights = _two_labels()
+    assert algorithm_one(labels, heights, _areas(40, 80)) == 2
+    assert algorithm_one(labels, heights, _areas(50, 50)) == 2   # both bounds inclusive
+
+
+def test_algorithm_one_returns_none_when_the_highest_label_is_not_a_parts_area():
+    labels, heights = _two_labels()
+    assert algorithm_one(labels, heights, _areas(51, 200)) is None   # too small, though label 1 would fit
+    assert algorithm_one(labels, heights, _areas(10, 49)) is None    # too large
+    assert algorithm_one(np.zeros((5, 5), int), np.zeros((5, 5)), _areas(1, 10)) is None
+
+
+# -- algorithm_two ------------------------------------------------------------------------------------------------------
+def _fragments():
+    """Labels of a head (1), its shank (2), a far fragment (3), a low fragment beside the head (4),
+    a floor-sized label (5), a long thin strip (6) and a speck (7), on a 0.5 mm grid; cut at 0 mm."""
+    shape = (100, 100)
+    labels = np.zeros(shape, int)
+    heights = np.full(shape, np.nan)
+
+    def put(label, rows, cols, z):
+        labels[rows, cols] = label
+        heights[rows, cols] = z
+
+    put(1, slice(40, 50), slice(40, 50), 20.0)   # head: centre (44.5, 44.5) px
+    put(2, slice(42, 48), slice(52, 72), 15.0)   # shank: centre (44.5, 61.5) px, 8.5 mm from the head's
+    put(3, slice(5, 15), slice(5, 15), 18.0)     # 27.9 mm away
+    put(4, slice(55, 65), slice(40, 50), 3.0)    # 7.5 mm away, but 3 < 0.2 * 20 above the cut
+    put(5, slice(80, 100), slice(0, 100), 25.0)  # 2000 px: more than a part
+    put(6, slice(30, 31), slice(0, 100), 30.0)   # 100 px, but 50 mm long
+    put(7, slice(60, 62), slice(80, 82), 40.0)   # 4 px: smaller than a fragment
+    return labels, heights
+
+
+@pytest.fixture(scope="module")
+def fragment_config():
+    return SegmentConfig(cut_depth_mm=27.0, window_half_mm=27.0, edge_jump_mm=1.87, fine_edge_jump_mm=0.93,
+                         min_area_px=200, max_area_px=1000, fragment_area_px=20, join_distance_mm=13.6,
+                         master_fraction=0.2, max_top_extent_mm=30.0)
+
+
+def test_algorithm_two_joins_head_and_shank_and_drops_the_rest(fragment_config):
+    labels, heights = _fragments()
+    joined = algorithm_two(labels, heights, 0.0, Calibration(), fragment_config)
+    assert joined[0] == 1          # the master: highest mean among the kept labels
+    assert sorted(joined) == [1, 2]
+
+
+def test_algorithm_two_does_not_join_a_shank_beyond_the_join_distance(fragment_config):
+    labels, heights = _fragments()
+    shank = labels == 2
+    labels[shank], heights[shank] = 0, np.nan
+    labels[42:48, 75:95], heights[42:48, 75:95] = 2, 15.0   # centre 40 px = 20 mm from the head's
+    assert sorted(algorithm_two(labels, heights, 0.0, Calibration(), fragment_config)) == [1]
+
+
+def test_algorithm_two_measures_heights_above_the_cut(fragment_config):
+    labels, heights = _fragments()
+    # 3 mm above a cut at -10 mm is 13 above it: over 0.2 * 30, and the low fragment joins
+    joined = algorithm_two(labels, heights, -10.0, Calibration(), fragment_config)
+    assert sorted(joined) == [1, 2, 4]
+
+
+def test_algorithm_two_returns_nothing_without_fragments(fragment_config):
+    labels = np.zeros((20, 20), int)
+    labels[5:7, 5:7] = 1
+    heights = np.where(labels > 0, 10.0, np.nan)
+    assert algorithm_two(labels, heights, 0.0, Calibration(), fragment_config) == []
+
+
+# -- reclaim_edges ------------------------------------------------------------------------------------------------
+def test_reclaim_edges_grows_back_over_the_same_surface_only():
+    heights = np.full((12, 12), 5.0)
+    heights[:, 8:] = 9.0                         # a real edge at column 8
+    mask = np.zeros(heights.shape, bool)
+    mask[4:8, 3:6] = True
+    grown = reclaim_edges(mask, heights, 0.93, pixels=2)
+    expected = np.zeros(heights.shape, bool)
+    expected[2:10, 1:8] = True
+    np.testing.assert_array_equal(grown, expected)
+
+
+# -- segment_topmost on scans -------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def segment_config(bolt):
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    return LocateConfig.for_database(database).segment
+
+
+def lying_pose(mesh, x, y, yaw_deg, tilt_deg=RESTING_TILT_DEG, floor=FLOOR_MM) -> np.ndarray:
+    """A bolt lying with its axis along yaw (head toward -y before the yaw), its lowest point on the floor."""
+    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix()  # Rz(yaw) Rx(90 + tilt)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = (x, y, floor - lowest_z(mesh, rotation))
+    return pose
+
+
+def resting_on(mesh, lower: np.ndarray, upper: np.ndarray, clearance_mm: float = 0.05) -> np.ndarray:
+    """`upper` lifted until it clears the part at `lower`: it lies on it."""
+    import trimesh
+
+    below = raycasting_scene([mesh.copy().apply_transform(lower)])
+    points = trimesh.sample.sample_surface(mesh, 20000, seed=1)[0] @ upper[:3, :3].T + upper[:3, 3]
+    z, _, _ = cast_down(below, points[:, 0], points[:, 1], 200.0)
+    lift = float(np.nanmax(z - points[:, 2])) if np.isfinite(z).any() else 0.0
+    lifted = upper.copy()
+    lifted[2, 3] += max(lift, 0.0) + clearance_mm
+    return lifted
+
+
+NOISE_FREE = SceneConfig(parts=1, sensor=IVC3DConfig().noise_free())
+
+
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 60.0, 90.0])
+def test_segment_topmost_takes_a_lying_bolt_and_nothing_else(bolt, segment_config, yaw):
+    pose = lying_pose(bolt.mesh, 50.0, 50.0, yaw)
+    scene = scan_pile(bolt, pose[None], NOISE_FREE, np.random.default_rng(0))
+    visible = (scene.virtual.hit_id == 0) & scene.virtual.measured
+    candidate = segment_topmost(scene.scan.heights, scene.scan.calibration, segment_config)
+    assert candidate is not None
+    assert (candidate.mask & visible).sum() >= 0.8 * visible.sum()
+    assert not (candidate.mask & ~visible).any()
+    assert candidate.algorithm in (1, 2)
+    # the true top: the virtual plane lowered in raw steps (0.01 mm) until more than 100 px lie above it
+    # (heights are multiples of the step: compared to half a step)
+    heights = scene.scan.heights
+    assert (heights > candidate.top_mm - 0.005).sum() > 100
+    assert (heights > candidate.top_mm + 0.015).sum() <= 100
+
+
+@pytest.fixture(scope="module")
+def crossed(bolt):
+    """Two bolts: one lying, the other lying across it, centre over centre."""
+    lower = lying_pose(bolt.mesh, 50.0, 50.0, 0.0)
+    upper = resting_on(bolt.mesh, lower, lying_pose(bolt.mesh, 50.0, 50.0, 90.0))
+    scene = scan_pile(bolt, np.array([lower, upper]), NOISE_FREE, np.random.default_rng(0))
+    assert scene.truth["instances"][1]["covered_fraction"] == 0.0
+    assert scene.truth["instances"][0]["covered_fraction"] > 0.2
+    return scene
+
+
+def test_segment_topmost_takes_the_upper_of_two_crossed_bolts(crossed, segment_config):
+    lower = (crossed.virtual.hit_id == 0) & crossed.virtual.measured
+    upper = (crossed.virtual.hit_id == 1) & crossed.virtual.measured
+    candidate = segment_topmost(crossed.scan.heights, crossed.scan.calibration, segment_config)
+    assert (candidate.mask & upper).sum() >= 0.8 * upper.sum()
+    assert (candidate.mask & upper).sum() > 2 * (candidate.mask & lower).sum()
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() (lines 257-260) joins the visible "
+                   "part of a lower bolt to the upper one lying across it: its bbox centre is within join_distance "
+                   "of the master's and its mean height above the cut is over master_fraction of the master's")
+def test_segment_topmost_leaves_out_the_lower_of_two_crossed_bolts(crossed, segment_config):
+    lower = (crossed.virtual.hit_id == 0) & crossed.virtual.measured
+    candidate = segment_topmost(crossed.scan.heights, crossed.scan.calibration, segment_config)
+    assert (candidate.mask & lower).sum() <= 0.05 * lower.sum()
+
+
+def test_segment_topmost_respects_exclude(bolt, segment_config):
+    first = lying_pose(bolt.mesh, 30.0, 30.0, 30.0)
+    second = lying_pose(bolt.mesh, 70.0, 70.0, -20.0, floor=FLOOR_MM - 3.0)  # lower down
+    scene = scan_pile(bolt, np.array([first, second]), NOISE_FREE, np.random.default_rng(0))
+    heights, calibration = scene.scan.heights, scene.scan.calibration
+    seen = [(scene.virtual.hit_id == k) & scene.virtual.measured for k in (0, 1)]
+    top = segment_topmost(heights, calibration, segment_config)
+    assert (top.mask & seen[0]).sum() >= 0.8 * seen[0].sum()
+    assert not (top.mask & seen[1]).any()
+    exclude = np.zeros(heights.shape, bool)
+    exclude[:, :100] = True   # the first bolt's half of the scan
+    rest = segment_topmost(heights, calibration, segment_config, exclude=exclude)
+    assert not (rest.mask & exclude).any()
+    assert (rest.mask & seen[1]).sum() >= 0.8 * seen[1].sum()
+    assert segment_topmost(heights, calibration, segment_config, exclude=np.ones(heights.shape, bool)) is None

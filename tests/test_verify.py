@@ -1,0 +1,194 @@
+"""The depth-consistency check of a posed model against the scan (Park et al.'s depth and cover errors)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from database.build import DatabaseConfig, build_database
+from database.render import lowest_z
+from registration.locate import LocateConfig
+from registration.verify import PosedModel, expected_missing, outline_continued, verify_pose
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
+from scanner.scene import SceneConfig, scan_pile
+from scanner.shadows import Camera
+from scanner.spikes import SpikeConfig, remove_spikes
+
+FLOOR_MM = 10.0
+RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip
+CAMERA = Camera(30.0, 1)  # the default virtual IVC-3D's
+
+
+def lying_pose(mesh, x, y, yaw_deg, tilt_deg=RESTING_TILT_DEG) -> np.ndarray:
+    """A bolt lying along yaw, its lowest point on the floor."""
+    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix()
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = (x, y, FLOOR_MM - lowest_z(mesh, rotation))
+    return pose
+
+
+def resting_on(mesh, lower: np.ndarray, upper: np.ndarray, clearance_mm: float = 0.05) -> np.ndarray:
+    """`upper` lifted until it clears the part at `lower`: it lies on it."""
+    import trimesh
+
+    below = raycasting_scene([mesh.copy().apply_transform(lower)])
+    points = trimesh.sample.sample_surface(mesh, 20000, seed=1)[0] @ upper[:3, :3].T + upper[:3, 3]
+    z, _, _ = cast_down(below, points[:, 0], points[:, 1], 200.0)
+    lifted = upper.copy()
+    lifted[2, 3] += max(float(np.nanmax(z - points[:, 2])), 0.0) + clearance_mm
+    return lifted
+
+
+def _scan(bolt, poses, sensor, seed=2):
+    scene = scan_pile(bolt, np.asarray(poses), SceneConfig(parts=len(poses), sensor=sensor),
+                      np.random.default_rng(seed))
+    calibration = scene.scan.calibration
+    heights = remove_spikes(scene.scan.heights, calibration.z_scale_mm, SpikeConfig()).heights
+    return scene, heights, calibration
+
+
+@pytest.fixture(scope="module")
+def config(bolt):
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    return LocateConfig.for_database(database).verify
+
+
+@pytest.fixture(scope="module")
+def model(bolt):
+    return PosedModel(bolt.mesh)
+
+
+# -- PosedModel ------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 75.0])
+def test_posed_model_heights_are_the_ideal_scan_heights(bolt, model, yaw):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, yaw)
+    scene, _, calibration = _scan(bolt, [truth], IVC3DConfig().noise_free())
+    heights = model.heights(truth, calibration)
+    seen = (scene.virtual.hit_id == 0) & scene.virtual.measured
+    both = seen & np.isfinite(heights)
+    assert both.sum() >= seen.sum() - 2            # a grazing ray at the silhouette may miss
+    np.testing.assert_allclose(heights[both], scene.scan.heights[both], atol=0.01)
+    # the footprint is where the bolt is seen from straight above
+    assert (np.isfinite(heights) != (scene.virtual.hit_id == 0)).sum() <= 2
+
+
+def test_posed_model_window_holds_the_footprint(bolt, model):
+    calibration = Calibration()
+    pose = lying_pose(bolt.mesh, 3.0, 97.0, 40.0)   # at the scan's corner: clipped
+    window = model.window(pose, calibration)
+    heights = model.heights(pose, calibration)
+    outside = np.isfinite(heights).copy()
+    outside[window] = False
+    assert np.isfinite(heights).any() and not outside.any()
+    assert window[0].start >= 0 and window[1].start == 0 and window[0].stop == calibration.shape[0]
+
+
+# -- verify_pose ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 75.0])
+def test_verdict_at_the_ground_truth_of_a_free_bolt(bolt, model, config, yaw):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, yaw)
+    _, heights, calibration = _scan(bolt, [truth], IVC3DConfig())
+    verdict = verify_pose(heights, model, truth, calibration, config, CAMERA)
+    assert verdict.accepted
+    assert verdict.confidence > 0.95
+    assert verdict.covered < 0.01
+    assert verdict.violated < 0.01 and verdict.unexplained < 0.02
+    assert verdict.continued <= config.max_continued
+    assert verdict.measured >= config.min_measured
+    assert verdict.shadowed < 0.01
+
+
+@pytest.mark.parametrize("shift", [(3.0, 0.0), (-3.0, 0.0), (0.0, 3.0), (0.0, -3.0)])
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 75.0])
+def test_verdict_rejects_a_bolt_shifted_sideways(bolt, model, config, yaw, shift):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, yaw)
+    _, heights, calibration = _scan(bolt, [truth], IVC3DConfig())
+    moved = truth.copy()
+    moved[:2, 3] += shift
+    verdict = verify_pose(heights, model, moved, calibration, config, CAMERA)
+    assert not verdict.accepted
+    assert verdict.confidence < config.min_confidence
+
+
+@pytest.fixture(scope="module")
+def crossed(bolt):
+    """A bolt lying on the floor with another lying across it, centre over centre."""
+    lower = lying_pose(bolt.mesh, 50.0, 50.0, 0.0)
+    upper = resting_on(bolt.mesh, lower, lying_pose(bolt.mesh, 50.0, 50.0, 90.0))
+    scene, heights, calibration = _scan(bolt, [lower, upper], IVC3DConfig())
+    assert scene.truth["instances"][0]["covered_fraction"] > 0.2
+    return lower, upper, heights, calibration
+
+
+def test_verdict_rejects_a_bolt_with_another_lying_across_it(model, config, crossed):
+    lower, _, heights, calibration = crossed
+    verdict = verify_pose(heights, model, lower, calibration, config, CAMERA)
+    assert verdict.covered > config.max_covered
+    assert not verdict.accepted
+
+
+def test_verdict_accepts_the_bolt_lying_on_top(model, config, crossed):
+    _, upper, heights, calibration = crossed
+    verdict = verify_pose(heights, model, upper, calibration, config, CAMERA)
+    assert verdict.accepted and verdict.covered < 0.01
+
+
+@pytest.mark.parametrize("turn", [0.0, 17.0])
+def test_a_flat_top_laid_flush_into_the_floor_is_rejected_by_its_outline(bolt, model, config, turn):
+    # a bolt elsewhere in the bin; the floor around (25, 25) is bare
+    _, heights, calibration = _scan(bolt, [lying_pose(bolt.mesh, 65.0, 65.0, 30.0)], IVC3DConfig())
+    rotation = Rotation.from_euler("z", turn, degrees=True).as_matrix()     # standing, head up
+    flush = np.eye(4)
+    flush[:3, :3] = rotation
+    flush[:3, 3] = (25.0, 25.0, FLOOR_MM - float((bolt.mesh.vertices @ rotation.T)[:, 2].max()))
+    model_heights = model.heights(flush, calibration)
+    assert np.nanmax(model_heights) == pytest.approx(FLOOR_MM, abs=1e-3)
+    continued = outline_continued(heights, model_heights, np.isfinite(model_heights), config)
+    assert continued > config.max_continued
+    verdict = verify_pose(heights, model, flush, calibration, config, CAMERA)
+    assert verdict.continued == pytest.approx(continued)
+    assert not verdict.accepted
+    # the floor agrees with the flat top: only the outline tells
+    assert verdict.confidence > config.min_confidence
+
+
+def test_outline_continued_is_zero_around_a_real_edge(config):
+    heights = np.full((40, 40), 10.0)
+    model_heights = np.full((40, 40), np.nan)
+    model_heights[15:25, 15:25] = 18.0
+    heights[15:25, 15:25] = 18.0
+    footprint = np.isfinite(model_heights)
+    assert outline_continued(heights, model_heights, footprint, config) == 0.0
+    # the scan carrying on at the model's height all around: all of the ring continues
+    assert outline_continued(np.full((40, 40), 18.0), model_heights, footprint, config) == 1.0
+    # a ring that is mostly missing says nothing
+    sparse = np.full((40, 40), np.nan)
+    sparse[15:25, 15:25] = 18.0
+    sparse[0, 0] = 18.0
+    assert outline_continued(sparse, model_heights, footprint, config) == 0.0
+
+
+def test_verdict_needs_the_scan_to_show_the_footprint(bolt, model, config):
+    calibration = Calibration()
+    nothing = np.full(calibration.shape, np.nan)
+    verdict = verify_pose(nothing, model, lying_pose(bolt.mesh, 50.0, 50.0, 0.0), calibration, config, CAMERA)
+    assert verdict.measured == 0.0 and not verdict.accepted
+
+
+# -- expected_missing -----------------------------------------------------------------------------------------------
+def test_expected_missing_explains_the_bolts_own_camera_shadow(bolt, model, config):
+    truth = lying_pose(bolt.mesh, 50.0, 50.0, 30.0)
+    scene, heights, calibration = _scan(bolt, [truth], IVC3DConfig().noise_free())
+    model_heights = model.heights(truth, calibration)
+    unseen = expected_missing(heights, model_heights, calibration, config, CAMERA)
+    occluded = scene.virtual.camera_occlusion & (scene.virtual.hit_id == 0) & np.isfinite(model_heights)
+    assert occluded.sum() > 10
+    assert (unseen & occluded).sum() >= 0.9 * occluded.sum()
+    assert not (unseen & ~np.isfinite(model_heights)).any()
+    # with the camera on the other side the same pixels are not all explained
+    other = expected_missing(heights, model_heights, calibration, config, Camera(30.0, -1))
+    assert (other & occluded).sum() < (unseen & occluded).sum()
