@@ -30,6 +30,10 @@ from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
 from .verify import PosedModel, VerifyConfig, verify_pose
 
 
+# ICP needs a few correspondences more than the six degrees of freedom it solves for.
+MIN_SOURCE_POINTS = 6
+
+
 @dataclass(frozen=True)
 class LocateConfig:
     """Everything `locate` needs to know, one typed object per stage.
@@ -178,10 +182,16 @@ class Locator:
             if candidate is None:
                 break
             result.candidates.append(candidate)
-            with timer("ncc"):
-                hypotheses = self.rough(state, candidate)
-            with timer("icp"):
-                estimate, accepted = self.refine_and_verify(state, candidate, hypotheses)
+            estimate, accepted = None, False
+            for grouping in (candidate.mask, candidate.alternative):  # algorithm 2's grouping if the first fails
+                if grouping is None or accepted:
+                    continue
+                with timer("ncc"):
+                    hypotheses = self.rough(state, grouping)
+                with timer("icp"):
+                    found, found_accepted = self.refine_and_verify(state, candidate, hypotheses)
+                if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
+                    estimate, accepted = found, found_accepted
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
@@ -221,51 +231,21 @@ class Locator:
         x, y = pixel_coordinates(scan.shape, scan.calibration)
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
-    def rough(self, state: ScanState, candidate: Candidate) -> list[Hypothesis]:
-        """NCC rough poses of the candidate, and of its alternative grouping (best of each in turn)."""
+    def rough(self, state: ScanState, grouping: np.ndarray) -> list[Hypothesis]:
+        """NCC rough poses of the candidate pixels `grouping`."""
         searchable = np.isfinite(state.heights) & ~state.exclude
-        groupings = [candidate.mask] + ([candidate.alternative] if candidate.alternative is not None else [])
-        found = [rough_poses(state.heights, searchable, mask, self.index, state.calibration, self.config.rough,
-                             distance=self.rotation_distance) for mask in groupings]
-        merged = [h for rank in zip(*found) for h in rank] if len(found) > 1 else found[0]
-        if len(found) > 1:  # what the shorter list lacks
-            longest = max(found, key=len)
-            merged += longest[min(len(f) for f in found):]
-        distinct: list[Hypothesis] = []
-        for hypothesis in merged:
-            if not any(self.rotation_distance(hypothesis.pose, other.pose) < self.config.rough.distinct_deg
-                       and np.linalg.norm(hypothesis.pose[:3, 3] - other.pose[:3, 3]) < self.config.source_depth_mm
-                       for other in distinct):
-                distinct.append(hypothesis)
-        return distinct
+        return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, self.config.rough,
+                           distance=self.rotation_distance)
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate,
                           hypotheses: list[Hypothesis]) -> tuple[PoseEstimate | None, bool]:
-        """Refine the hypotheses by ICP and keep the one the scan agrees with best."""
+        """Refine the hypotheses and keep the one the scan agrees with best."""
         best, best_key = None, None
         for hypothesis in hypotheses:
             points = self.source_points(state, hypothesis.pose)
-            if len(points) < 6:
+            if len(points) < MIN_SOURCE_POINTS:
                 continue
-            start = hypothesis.pose
-            step = self.config.refine.spin_step_deg
-            if self.spin_period_deg:
-                start = best_spin(points, start, self.surface, self.symmetry.axis,
-                                  np.arange(0.0, self.spin_period_deg, 2 * step),
-                                  self.config.refine.correspondence_mm[0])
-            refined = refine_pose(points, start, self.surface, self.config.refine)
-            if self.spin_period_deg:
-                # Once refined, the turn about the axis shows clearly, and a wrong turn may have held
-                # the axis off by a degree or two: turn it right and let ICP settle the rest.
-                turned = best_spin(points, refined.pose, self.surface, self.symmetry.axis,
-                                   np.arange(0.0, self.spin_period_deg, step), self.config.refine.correspondence_mm[-1])
-                settle = replace(self.config.refine, correspondence_mm=self.config.refine.correspondence_mm[-2:])
-                refined = refine_pose(points, turned, self.surface, settle)
-            if refined.unobserved:  # a flat top or a bare shank: its outline says where it lies
-                refined.pose = align_outline(refined.pose, refined.weak, state.heights,
-                                             self.model.heights(refined.pose, state.calibration), state.calibration,
-                                             self.config.refine, self.config.segment.edge_jump_mm,
-                                             self.config.verify.agree_mm)
+            refined = self.refine(state, points, hypothesis.pose)
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
                                   state.camera)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
@@ -278,6 +258,34 @@ class Locator:
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
                 break  # the scan agrees with it so well that no other hypothesis can do better
         return best, bool(best_key and best_key[0])
+
+    def refine(self, state: ScanState, points: np.ndarray, rough_pose: np.ndarray):
+        """ICP from the rough pose, with the turn about the axis the sampling skipped, and the outline.
+
+        1. the turn that fits best, every two spin steps over one period (the hexagon's 60 deg);
+        2. ICP (`refine_pose`);
+        3. the turn again, every spin step, now that the axis is right; a wrong turn may have
+           held the axis off by a degree or two, so ICP settles once more;
+        4. where ICP could not observe a translation (a flat top, a bare shank), the outline
+           is laid on the scan's edges (`align_outline`).
+        """
+        config = self.config.refine
+        start = rough_pose
+        if self.spin_period_deg:
+            turns = np.arange(0.0, self.spin_period_deg, 2 * config.spin_step_deg)
+            start = best_spin(points, start, self.surface, self.symmetry.axis, turns, config.correspondence_mm[0])
+        refined = refine_pose(points, start, self.surface, config)
+        if self.spin_period_deg:
+            turns = np.arange(0.0, self.spin_period_deg, config.spin_step_deg)
+            turned = best_spin(points, refined.pose, self.surface, self.symmetry.axis, turns,
+                               config.correspondence_mm[-1])
+            settle = replace(config, correspondence_mm=config.correspondence_mm[-2:])
+            refined = refine_pose(points, turned, self.surface, settle)
+        if refined.unobserved:
+            refined.pose = align_outline(refined.pose, refined.weak, state.heights,
+                                         self.model.heights(refined.pose, state.calibration), state.calibration,
+                                         config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm)
+        return refined
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """Scan points near the model at `pose`: within its dilated footprint and close to its surface."""

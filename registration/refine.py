@@ -45,7 +45,9 @@ class RefineConfig:
     correspondence_mm : tuple of float
         Maximum correspondence distance of each ICP round (coarse to fine).
     iterations : int
-        ICP iterations per round.
+        ICP iterations per round at most...
+    converged : float
+        ...and a round ends once fitness and RMSE change by less than this (relative).
     kernel_mm : float
         Scale of the Tukey kernel: residuals well beyond it stop counting.
     facing_deg : float
@@ -64,6 +66,7 @@ class RefineConfig:
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
     iterations: int = 30
+    converged: float = 1e-4
     kernel_mm: float = 0.5
     facing_deg: float = 80.0
     observed_ratio: float = 0.02
@@ -145,7 +148,8 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
         result = reg.registration_icp(
             source, target, distance, estimate,
             reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
-            reg.ICPConvergenceCriteria(max_iteration=config.iterations))
+            reg.ICPConvergenceCriteria(relative_fitness=config.converged, relative_rmse=config.converged,
+                                       max_iteration=config.iterations))
         estimate = np.asarray(result.transformation)
     pose = np.linalg.inv(estimate)
     matched = np.asarray(result.correspondence_set)

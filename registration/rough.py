@@ -1,22 +1,30 @@
-"""Rough pose by normalized cross-correlation against the database (thesis §3.3).
+"""Rough pose by comparing the candidate with every template of the database (thesis §3.3).
 
 The thesis slid every template over the image with Matlab's ``normxcorr2`` and took
 the highest peak; background pixels, zero in its templates, swamped the score when
-parts touched (its Fig. 43). Here the correlation is masked: it runs only over the
+parts touched (its Fig. 43). Here the comparison is masked: it runs only over the
 pixels where the template shows the part and the scan has data, so neither the
-template's background nor the scan's shadows count.
+template's background nor the scan's shadows count. It ranks placements by depth
+error rather than by NCC: NCC is blind to the scale of the heights, so a flat template
+(a bolt on its head) correlates with any flat patch, while the depth error, the RMS
+height difference once the best offset is taken out (Park et al.), does not. The
+error is divided by how well template and candidate overlap, so that the outline
+counts too. The masked sums behind NCC give the depth error as well.
 
 The search is coarse to fine, and only where the candidate can be:
 
-1. every template, at a coarse scale (pixels pooled by `coarse_factor`), at every
-   shift that keeps the template's centre near the candidate's centre, scored by
-   masked NCC computed for all templates and shifts at once as matrix products;
-2. the best templates at full resolution, by OpenCV's ``matchTemplate``
-   (``TM_CCOEFF_NORMED`` with the template's mask: the thesis's ``normxcorr2``),
+1. `coarse_search`: every template, pooled by `coarse_factor`, at every shift that
+   keeps its centre within `search_mm` of the candidate's centre, in a few matrix
+   products over all templates and shifts at once;
+2. `fine_search`: the best `refine_count` templates at full resolution around their
+   coarse placement, each residual truncated at `robust_mm` (`truncated_depth_error`),
    with a sub-pixel peak;
-3. the peak converts into a 6-DoF pose: the template's rotation, and the model
-   origin at the peak pixel, at the template's base plane plus ``origin_z``, the
-   base plane set by the median height difference between scan and template.
+3. `distinct`: the best `top_k` placements of different orientations;
+4. `placement_hypothesis`: each placement as a 6-DoF pose (the template's rotation; the
+   model origin on the peak pixel, ``origin_z`` above the template's base plane, which
+   lies at the median height difference between scan and template), with the masked
+   NCC of OpenCV's ``matchTemplate`` (``TM_CCOEFF_NORMED``, the thesis's ``normxcorr2``)
+   as its reported score, the thesis's "best match".
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ INNER_BLOCK_SHARE = 0.75
 OUTLINE_BLOCK_SHARE = 0.5
 # Axis directions closer than this (as unit-vector components) are one view.
 VIEW_TOLERANCE = 1e-6
+# Clipped means that pull the offset of the robust depth error toward the bulk of the pixels.
+TRUNCATION_ROUNDS = 2
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
@@ -122,6 +132,7 @@ class TemplateStack:
     values: np.ndarray
     outline: np.ndarray
     area: np.ndarray
+    order: np.ndarray | None = None
 
     @classmethod
     def of(cls, depth: np.ndarray, mask: np.ndarray, inner: np.ndarray | None = None) -> "TemplateStack":
@@ -131,7 +142,10 @@ class TemplateStack:
         m = inner.reshape(k, -1).astype(np.float32)
         t = np.where(inner, depth, 0.0).reshape(k, -1).astype(np.float32)
         outline = mask.reshape(k, -1).astype(np.float32)
-        return cls(np.stack([m, t, t * t]), np.stack([m, t]), outline, outline.sum(axis=1))
+        inner_flat = inner.reshape(k, -1)
+        longest = max(int(inner_flat.sum(axis=1).max()), 1)
+        order = np.argsort(~inner_flat, axis=1, kind="stable")[:, :longest]   # each template's inner pixels first
+        return cls(np.stack([m, t, t * t]), np.stack([m, t]), outline, outline.sum(axis=1), order)
 
     @classmethod
     def eroded(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int) -> "TemplateStack":
@@ -145,6 +159,11 @@ class TemplateStack:
 
     def __len__(self) -> int:
         return self.weights.shape[1]
+
+    def subset(self, index: np.ndarray) -> "TemplateStack":
+        """The stack of templates `index` only."""
+        return TemplateStack(self.weights[:, index], self.values[:, index], self.outline[index], self.area[index],
+                             None if self.order is None else self.order[index])
 
 
 def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, extra: np.ndarray | None = None,
@@ -236,6 +255,43 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) 
     return np.where(valid, median, 0.0), valid
 
 
+@dataclass(frozen=True)
+class TemplatePixels:
+    """Each template's footprint as a list of pixels, for scoring at its own few placements.
+
+    Attributes
+    ----------
+    rows, cols : (K, L) int ndarray
+        Footprint pixels of each template, padded to the longest.
+    used : (K, L) bool ndarray
+        False for the padding.
+    inner : (K, L) bool ndarray
+        Pixels of the inner mask (heights are compared there).
+    depth : (K, L) float32 ndarray
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    used: np.ndarray
+    inner: np.ndarray
+    depth: np.ndarray
+
+    @classmethod
+    def of(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int) -> "TemplatePixels":
+        inner = TemplateStack.eroded(depth, mask, edge_px).weights[0].reshape(mask.shape) > 0
+        k, w = len(mask), mask.shape[2]
+        flat = mask.reshape(k, -1)
+        longest = max(int(flat.sum(axis=1).max()), 1)
+        order = np.argsort(~flat, axis=1, kind="stable")[:, :longest]
+        used = np.take_along_axis(flat, order, axis=1)
+        return cls(order // w, order % w, used, np.take_along_axis(inner.reshape(k, -1), order, axis=1) & used,
+                   np.take_along_axis(depth.reshape(k, -1), order, axis=1).astype(np.float32))
+
+    def subset(self, index: np.ndarray) -> "TemplatePixels":
+        return TemplatePixels(self.rows[index], self.cols[index], self.used[index], self.inner[index],
+                              self.depth[index])
+
+
 @dataclass
 class TemplateIndex:
     """A database's templates flattened for the search, at full and at coarse resolution.
@@ -250,6 +306,7 @@ class TemplateIndex:
     coarse_shape: tuple[int, int]
     edge_px: int = 1
     view: np.ndarray | None = None
+    pixels: TemplatePixels | None = None
 
     @classmethod
     def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1) -> "TemplateIndex":
@@ -258,7 +315,7 @@ class TemplateIndex:
         depth, inner_mask = pool(database.depth, inner, factor, INNER_BLOCK_SHARE)
         _, mask = pool(database.depth, database.mask, factor, OUTLINE_BLOCK_SHARE)
         return cls(database, factor, TemplateStack.of(depth, mask, inner_mask & mask), depth.shape[1:], edge_px,
-                   view_ids(database))
+                   view_ids(database), TemplatePixels.of(database.depth, database.mask, edge_px))
 
 
 def view_ids(database: TemplateDatabase) -> np.ndarray:
@@ -351,7 +408,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
     ranked, corners = coarse_search(index, window, reach, config)
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
-                             config.robust_mm, config.min_iou)
+                             config.robust_mm, config.min_iou, index.pixels)
     chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
 
@@ -374,19 +431,21 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
     error = placement_error(index.coarse, values, valid, candidate, config.min_coverage, min_iou=config.min_iou)
     best = np.argmin(error, axis=1)
     best_error = error[np.arange(len(error)), best]
-    order = [k for k in np.argsort(best_error) if np.isfinite(best_error[k])]
+    order = np.argsort(best_error)
+    order = order[np.isfinite(best_error[order])]
     if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
         _, first = np.unique(index.view[order], return_index=True)
-        order = [order[i] for i in sorted(first)]
-    ranked = np.array(order[:config.refine_count], dtype=int)
+        order = order[np.sort(first)]
+    ranked = order[:config.refine_count].astype(int)
     return ranked, grid[best[ranked]] * f
 
 
 def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, corners: np.ndarray, reach: int,
                 min_coverage: float, edge_px: int = 1, robust_mm: float | None = None,
-                min_iou: float = 0.0) -> list[tuple[int, np.ndarray]]:
+                min_iou: float = 0.0, pixels: TemplatePixels | None = None) -> list[tuple[int, np.ndarray]]:
     """Step 2: the best templates at full resolution, each within `reach` px of its coarse placement,
-    scored with the robust depth error (`truncated_depth_error`) where `robust_mm` is given.
+    scored like `placement_error` with the robust depth error (`truncated_depth_error`) where
+    `robust_mm` is given; only each template's own footprint pixels are read.
 
     Returns
     -------
@@ -399,12 +458,9 @@ def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, 
     offsets = np.array([(i, j) for i in range(-reach, reach + 1) for j in range(-reach, reach + 1)])
     limit = np.array(window.heights.shape) - (h, w)
     placed = np.clip(corners[:, None, :] + offsets[None], 0, limit)          # (n, S, 2)
-    flat = placed.reshape(-1, 2)
-    values, valid = shifted_patches(window.heights, window.valid, (h, w), flat)
-    _, candidate = shifted_patches(window.heights, window.candidate, (h, w), flat)
-    n, s = placed.shape[:2]
-    error = placement_error(TemplateStack.eroded(db.depth[ranked], db.mask[ranked], edge_px), values.reshape(n, s, -1),
-                            valid.reshape(n, s, -1), candidate.reshape(n, s, -1), min_coverage, robust_mm, min_iou)
+    chosen = pixels.subset(ranked) if pixels is not None \
+        else TemplatePixels.of(db.depth[ranked], db.mask[ranked], edge_px)
+    error = footprint_error(chosen, window, placed, (h, w), min_coverage, robust_mm, min_iou)
     side = 2 * reach + 1
     found = []
     for i, k in enumerate(ranked):
@@ -417,6 +473,46 @@ def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, 
         found.append((error[i, best], int(k), placed[i, best] + sub))
     found.sort(key=lambda item: item[0])
     return [(k, corner) for _, k, corner in found]
+
+
+def footprint_error(pixels: TemplatePixels, window: SearchWindow, placed: np.ndarray, shape: tuple[int, int],
+                    min_coverage: float, robust_mm: float | None, min_iou: float) -> np.ndarray:
+    """`placement_error` of each template (n) at its own placements `placed` (n, S, 2), from its pixel list.
+
+    Returns
+    -------
+    (n, S) ndarray, mm
+    """
+    width = window.heights.shape[1]
+    index = ((placed[..., 0:1] + pixels.rows[:, None, :]) * width
+             + placed[..., 1:2] + pixels.cols[:, None, :])                     # (n, S, L)
+    used = pixels.used[:, None, :]
+    valid = window.valid.ravel()[index] & used
+    candidate = window.candidate.ravel()[index] & used
+    values = window.heights.ravel()[index]
+    # candidate pixels anywhere under the template's box, for the union
+    table = np.pad(window.candidate.astype(np.int64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    r, c = placed[..., 0], placed[..., 1]
+    h, w = shape
+    in_box = table[r + h, c + w] - table[r, c + w] - table[r + h, c] + table[r, c]
+    inner = valid & pixels.inner[:, None, :]
+    count = np.maximum(inner.sum(axis=-1), 1)
+    residual = (values - pixels.depth[:, None, :]).astype(np.float32)
+    weight = inner.astype(np.float32)
+    offset = (weight * residual).sum(axis=-1) / count
+    if robust_mm is not None:
+        limit = np.float32(robust_mm)
+        for _ in range(TRUNCATION_ROUNDS):
+            offset += (weight * np.clip(residual - offset[..., None], -limit, limit)).sum(axis=-1) / count
+        squared = np.minimum(np.square(residual - offset[..., None]), limit * limit)
+    else:
+        squared = np.square(residual - offset[..., None])
+    rms = np.sqrt((weight * squared).sum(axis=-1) / count)
+    overlap, shared = valid.sum(axis=-1), candidate.sum(axis=-1)
+    iou = shared / np.maximum(overlap + in_box - shared, 1)
+    coverage = overlap / np.maximum(pixels.used.sum(axis=1)[:, None], 1)
+    ok = (coverage >= min_coverage) & (iou > min_iou) & (inner.sum(axis=-1) >= MIN_OVERLAP_PX)
+    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
 
 
 def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, corner: np.ndarray,
@@ -472,8 +568,9 @@ def truncated_depth_error(stack: TemplateStack, patches: np.ndarray, valid: np.n
     (K, S) ndarray, mm
     """
     inner = stack.weights[0] > 0
+    order = stack.order
     longest = max(int(inner.sum(axis=1).max()), 1)
-    order = np.argsort(~inner, axis=1, kind="stable")[:, :longest]           # inner pixels first
+    order = order[:, :longest]                                               # inner pixels first
     used = np.take_along_axis(inner, order, axis=1)                          # (K, L): padding is False
     template = np.take_along_axis(stack.values[1], order, axis=1)            # (K, L)
     gathered = np.take_along_axis(patches, order[:, None, :], axis=2).astype(np.float32)

@@ -122,7 +122,7 @@ class Candidate:
         The crop window, in scan pixels.
     alternative : (H, W) bool ndarray or None
         Where algorithm 1 found a label of a part's size and algorithm 2 would join
-        more fragments to it: that larger grouping, to be tried as well.
+        more fragments to it: that larger grouping, to be tried if the first fails.
     """
 
     mask: np.ndarray

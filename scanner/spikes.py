@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 
@@ -118,11 +118,15 @@ def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_sp
     small = small[small > 0]
     is_spike = np.zeros(n + 1, bool)
     if small.size:  # only patches small enough to be spikes need their median
-        highest = np.asarray(ndimage.maximum(heights, labels, small)).reshape(-1)
-        maybe = small[highest > plane_mm]
-        if maybe.size:
-            middle = np.asarray(ndimage.median(heights, labels, maybe)).reshape(-1)
-            is_spike[maybe[middle > plane_mm]] = True
+        in_small = np.isin(labels, small)
+        highest = np.full(n + 1, -np.inf)
+        np.fmax.at(highest, labels[in_small], heights[in_small])  # fmax: removed spikes are NaN by now
+        maybe = small[highest[small] > plane_mm]
+        if maybe.size:  # a few patches: their pixels, gathered once
+            chosen = np.isin(labels, maybe)
+            values, owners = heights[chosen], labels[chosen]
+            for label in maybe:
+                is_spike[label] = np.nanmedian(values[owners == label]) > plane_mm
     return is_spike[labels]
 
 
