@@ -67,7 +67,7 @@ class LocateConfig:
     rough: RoughConfig
     refine: RefineConfig
     verify: VerifyConfig
-    max_candidates: int = 4
+    max_candidates: int = 6
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None

@@ -258,7 +258,8 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     pad = int(math.ceil(config.max_shift_mm / min(calibration.x_pitch_mm, calibration.y_pitch_mm))) + 2
     window = (slice(max(0, rows.min() - pad), rows.max() + pad + 1), slice(max(0, cols.min() - pad), cols.max() + pad + 1))
     scan, model, inside = heights[window], model_heights[window], footprint[window]
-    edges = depth_edges(scan, edge_jump_mm)
+    seen = np.isfinite(scan)
+    edges = depth_edges(scan, edge_jump_mm) | (seen & ndimage.binary_dilation(~seen, np.ones((3, 3), bool)))
     border = inside & ~ndimage.binary_erosion(inside) & np.isfinite(scan) & (np.abs(scan - model) <= agree_mm)
     if border.sum() < OUTLINE_MIN_PIXELS or not edges.any():
         return pose

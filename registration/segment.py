@@ -3,9 +3,10 @@
     spikes removed ──▶ oversized tops (bin rim, an empty floor) set aside ──▶ true top
     ──▶ cut below the top ──▶ crop window around the highest point ──▶ depth edges,
     dilated and bridged ──▶ labels ──▶ algorithm 1: one label of a part's size
-                                    └▶ algorithm 2: finer edges; master label (highest
-                                       mean), drop low labels, join labels whose
-                                       centres are closer than half the part
+                                    └▶ algorithm 2: finer edges; labels running past the
+                                       window left out; master label (highest mean),
+                                       drop low labels, join labels whose centres
+                                       are closer than half the part
 
 Every threshold comes from the part (its diameter and the pixel areas of its
 templates) and the calibration (pixel pitch), through `SegmentConfig.for_part`; the
@@ -121,8 +122,10 @@ class Candidate:
     window : tuple of slice
         The crop window, in scan pixels.
     alternative : (H, W) bool ndarray or None
-        Where algorithm 1 found a label of a part's size and algorithm 2 would join
-        more fragments to it: that larger grouping, to be tried if the first fails.
+        Another grouping, to be tried if the first fails: where algorithm 1 found a
+        label of a part's size and algorithm 2 would join more fragments to it, that
+        larger grouping; where algorithm 2 joined fragments, its master label alone
+        (the join may have taken in a neighbour's fragment).
     """
 
     mask: np.ndarray
@@ -288,6 +291,27 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     return joined
 
 
+def beyond_window(labels: np.ndarray, window: tuple[slice, slice], shape: tuple[int, int]) -> np.ndarray:
+    """Labels of the crop window that run on beyond it (they touch a side of the window inside the scan).
+
+    The window reaches a part's diameter from the highest point on every side, so the
+    topmost part lies wholly inside it: a label that runs on past the window belongs to
+    something larger, such as the floor between the parts of a sparse pile.
+    """
+    rows, cols = window
+    sides = []
+    if rows.start > 0:
+        sides.append(labels[0])
+    if rows.stop < shape[0]:
+        sides.append(labels[-1])
+    if cols.start > 0:
+        sides.append(labels[:, 0])
+    if cols.stop < shape[1]:
+        sides.append(labels[:, -1])
+    touching = np.unique(np.concatenate(sides)) if sides else np.zeros(0, labels.dtype)
+    return touching[touching > 0]
+
+
 def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels: int = 2) -> np.ndarray:
     """Grow `mask` back over the pixels that edge dilation took from it.
 
@@ -347,6 +371,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
     one = algorithm_one(labels, local, config)
     fine = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
+    fine[np.isin(fine, beyond_window(fine, window, usable.shape))] = 0
     used = algorithm_two(fine, local, cut, calibration, config)
     joined = np.isin(fine, used) if used else None
     if one is not None:
@@ -356,7 +381,8 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         alternative = chosen | joined if joined is not None and (joined & ~chosen).sum() > config.fragment_area_px \
             and (joined & chosen).any() else None
     elif joined is not None:
-        chosen, algorithm, alternative = joined, 2, None
+        chosen, algorithm = joined, 2
+        alternative = fine == used[0] if len(used) > 1 else None
     else:  # neither algorithm made a part of the top: hand on what lies there, to be judged or set aside
         at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
@@ -378,5 +404,5 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
     return math.hypot((r1 - r0) * calibration.y_pitch_mm, (c1 - c0) * calibration.x_pitch_mm)
 
 
-__all__ = ["Candidate", "SegmentConfig", "algorithm_one", "algorithm_two", "bridge", "continuous_components",
+__all__ = ["Candidate", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
            "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "segment_topmost"]

@@ -68,13 +68,16 @@ class VerifyConfig:
     min_ring_measured : float
         ...once at least this fraction of the ring is measured (around a standing part
         the scanner sees little but shadow, and a few pixels say nothing).
+    overhang_px : int
+        A surface higher than the part just outside its outline may reach this far in
+        over it unseen: missing footprint pixels there count as shadowed.
     """
 
     agree_mm: float = 0.5
     min_confidence: float = 0.8
     sure_confidence: float = 0.97
     max_covered: float = 0.03
-    max_doubt: float = 0.05
+    max_doubt: float = 0.03
     min_measured: float = 0.3
     edge_px: int = 1
     steep_deg: float = 65.0
@@ -82,6 +85,7 @@ class VerifyConfig:
     ring_gap_px: int = 2
     max_continued: float = 0.25
     min_ring_measured: float = 0.2
+    overhang_px: int = 4
 
 
 @dataclass
@@ -199,7 +203,8 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
         # missing because something else, higher, stands in the camera's way: it may lie on the part
         others = np.where(footprint, np.nan, heights)
         by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)
-        shadowed = int((judged & ~scanned & by_others).sum())
+        shadowed = int((judged & ~scanned & (by_others | beside_higher(heights, model_heights, footprint,
+                                                                      config))).sum())
     n = max(agree + above + below + unexplained, 1)
     continued = outline_continued(heights, model_heights, footprint, config)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
@@ -222,6 +227,23 @@ def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration
     normals = grid_normals(model_heights, calibration)
     grazing = np.minimum(normals[..., 2], normals @ camera.direction) < np.cos(np.radians(config.steep_deg))
     return hidden | (grazing & np.isfinite(model_heights))
+
+
+def beside_higher(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
+                  config: VerifyConfig) -> np.ndarray:
+    """Pixels within `overhang_px` of a surface outside the footprint, as close to it, that stands above the model's edge.
+
+    Something higher that reaches the outline may lie over the part's edge where the
+    scan is missing (a bolt leaning on the head of a standing one, in the shadow of its shank).
+    """
+    if not footprint.any():
+        return np.zeros(footprint.shape, bool)
+    _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
+    edge = model_heights[r, c]
+    near = ndimage.binary_dilation(footprint, iterations=config.overhang_px) & ~footprint & np.isfinite(heights)
+    higher = np.zeros(footprint.shape, bool)
+    higher[near] = heights[near] > edge[near] + config.agree_mm
+    return ndimage.binary_dilation(higher, iterations=config.overhang_px) if higher.any() else higher
 
 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,

@@ -167,3 +167,25 @@ def test_config_changes_reach_the_stages(database, bolt):
     centres = np.array([p.pose[:3, 3] for p in picks])
     if len(picks) > 1:  # different parts, not the same one twice
         assert min(np.linalg.norm(a - b) for i, a in enumerate(centres) for b in centres[i + 1:]) > 5.0
+
+
+# Piles of the accuracy benchmark that binpick once got wrong, each for its own reason.
+ONCE_MISSED = [
+    # the floor between sparse parts was joined to a standing bolt's top
+    ("sparse", 15020, SceneConfig(parts=5)),
+    # a standing bolt's flat top framed by shadow: its outline was not laid on the border of missing data
+    ("standing, 40 deg, noisy", 12002, SceneConfig(sensor=IVC3DConfig(triangulation_angle_deg=40.0,
+                                                                      noise_sigma_mm=0.08))),
+    # the free bolt was the fifth part from the top
+    ("crowded", 14021, SceneConfig(parts=20, bin=Bin((50.0, 50.0), (60.0, 60.0)))),
+]
+
+
+@pytest.mark.parametrize("name, seed, config", ONCE_MISSED, ids=[m[0] for m in ONCE_MISSED])
+def test_piles_once_missed_give_a_free_bolt_at_the_strict_level(bolt, locator, database, name, seed, config):
+    scene = next(simulate_piles(1, seed=seed, config=config, part=bolt))
+    picks = locator.locate(scene.scan).picks
+    assert picks
+    match = match_pick(picks[0].pose, picks[0].rough_pose, scene.truth, database.mesh_vertices, database.symmetry)
+    assert match.free
+    assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0, match.errors

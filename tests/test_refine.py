@@ -13,7 +13,8 @@ from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.refine import ModelSurface, RefineConfig, best_spin, guard_translation, refine_pose
+from registration.refine import ModelSurface, RefineConfig, align_outline, best_spin, guard_translation, refine_pose
+from registration.verify import PosedModel
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.parts import Symmetry
@@ -234,3 +235,24 @@ def test_refine_config_for_database_bounds_the_motion(config):
     assert config.max_shift_mm == pytest.approx(4.0)
     assert config.max_turn_deg == pytest.approx(30.0)
     assert replace(config, max_shift_mm=1.0).max_shift_mm == 1.0
+
+
+# -- align_outline --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("shift", [(0.8, -0.6), (-1.0, 0.5)])
+def test_align_outline_lays_a_flat_top_framed_by_missing_data_on_its_outline(bolt, config, shift):
+    # a bolt standing on its tip: ICP sees a flat hexagon and cannot tell where it lies sideways;
+    # all around it the scan is missing (shadow), so its outline is the border of missing data
+    calibration = Calibration()
+    truth = np.eye(4)
+    truth[:3, 3] = (50.0, 50.0, 30.0)
+    model = PosedModel(bolt.mesh)
+    top = model.heights(truth, calibration)
+    heights = np.where(top >= np.nanmax(top) - 0.5, top, np.nan)          # only the flat top is measured
+    start = truth.copy()
+    start[:2, 3] += shift
+    weak = np.eye(3)[:, :2]                                               # x and y unobserved
+    aligned = align_outline(start, weak, heights, model.heights(start, calibration), calibration, config,
+                            edge_jump_mm=1.87, agree_mm=0.5)
+    assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5 * calibration.x_pitch_mm     # within half a pixel
+    np.testing.assert_array_equal(aligned[:3, :3], start[:3, :3])
+    assert aligned[2, 3] == start[2, 3]

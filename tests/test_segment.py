@@ -12,11 +12,11 @@ from skimage import measure
 from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
-from registration.segment import (SegmentConfig, algorithm_one, algorithm_two, bridge, crop_window, cut_below,
-                                  depth_edges, label_regions, oversized_tops, reclaim_edges, segment_topmost)
+from registration.segment import (SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge, crop_window,
+                                  cut_below, depth_edges, label_regions, oversized_tops, reclaim_edges, segment_topmost)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
-from scanner.scene import SceneConfig, scan_pile
+from scanner.scene import SceneConfig, scan_pile, simulate_piles
 
 FLOOR_MM = 10.0  # the default bin's floor
 RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip: the head a little up
@@ -385,6 +385,20 @@ def test_algorithm_two_returns_nothing_without_fragments(fragment_config):
     assert algorithm_two(labels, heights, 0.0, Calibration(), fragment_config) == []
 
 
+def test_beyond_window_names_the_labels_that_run_past_an_inner_side():
+    labels = np.zeros((10, 12), int)
+    labels[0, 2:5] = 1       # on the top side
+    labels[4:6, 4:6] = 2     # inside
+    labels[3:7, 11] = 3      # on the right side
+    labels[9, 6] = 4         # on the bottom side
+    inner = (slice(20, 30), slice(20, 32))
+    assert beyond_window(labels, inner, (100, 100)).tolist() == [1, 3, 4]
+    # sides on the scan's own border are not the window's: a part may lie against them
+    at_corner = (slice(0, 10), slice(88, 100))
+    assert beyond_window(labels, at_corner, (100, 100)).tolist() == [4]
+    assert beyond_window(labels, (slice(0, 10), slice(0, 12)), (10, 12)).tolist() == []
+
+
 # -- reclaim_edges ------------------------------------------------------------------------------------------------
 def test_reclaim_edges_grows_back_over_the_same_surface_only():
     heights = np.full((12, 12), 5.0)
@@ -466,7 +480,7 @@ def test_segment_topmost_takes_the_upper_of_two_crossed_bolts(crossed, segment_c
     assert (candidate.mask & upper).sum() > 2 * (candidate.mask & lower).sum()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() (lines 257-260) joins the visible "
+@pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() joins the visible "
                    "part of a lower bolt to the upper one lying across it: its bbox centre is within join_distance "
                    "of the master's and its mean height above the cut is over master_fraction of the master's")
 def test_segment_topmost_leaves_out_the_lower_of_two_crossed_bolts(crossed, segment_config):
@@ -490,3 +504,29 @@ def test_segment_topmost_respects_exclude(bolt, segment_config):
     assert not (rest.mask & exclude).any()
     assert (rest.mask & seen[1]).sum() >= 0.8 * seen[1].sum()
     assert segment_topmost(heights, calibration, segment_config, exclude=np.ones(heights.shape, bool)) is None
+
+
+def test_segment_topmost_offers_the_master_label_alone_when_algorithm_two_joined_more(segment_config):
+    # a disc too small for a whole part (algorithm 1 finds none) and a lower fragment beside it, apart by a gap
+    calibration = Calibration()
+    heights = np.full(calibration.shape, np.nan)
+    rows, cols = np.ogrid[:200, :200]
+    disc = (rows - 100) ** 2 + (cols - 100) ** 2 <= 8 ** 2
+    fragment = (abs(rows - 100) <= 4) & (cols >= 111) & (cols <= 126)
+    heights[disc], heights[fragment] = 30.0, 24.0
+    assert disc.sum() < segment_config.min_area_px
+    candidate = segment_topmost(heights, calibration, segment_config)
+    assert candidate.algorithm == 2
+    np.testing.assert_array_equal(candidate.mask, disc | fragment)
+    np.testing.assert_array_equal(candidate.alternative, disc)
+
+
+def test_segment_topmost_leaves_out_the_floor_between_the_parts_of_a_sparse_pile(bolt, segment_config):
+    # five bolts, three standing: the cut lies below the floor, and the parts' shadows cut the floor into
+    # pieces, one of which algorithm 2 joined to the highest bolt before the labels running past the window
+    # were left out
+    scene = next(simulate_piles(1, seed=15020, config=SceneConfig(parts=5), part=bolt))
+    parts = (scene.virtual.hit_id >= 0) & (scene.virtual.hit_id < len(scene.poses))
+    candidate = segment_topmost(scene.scan.heights, scene.scan.calibration, segment_config)
+    assert candidate.mask.sum() > segment_config.fragment_area_px
+    assert (candidate.mask & ~parts).sum() <= 0.02 * candidate.mask.sum()

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
-from registration.verify import PosedModel, expected_missing, outline_continued, verify_pose
+from registration.verify import PosedModel, beside_higher, expected_missing, outline_continued, verify_pose
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
 from scanner.scene import SceneConfig, scan_pile
@@ -192,3 +192,40 @@ def test_expected_missing_explains_the_bolts_own_camera_shadow(bolt, model, conf
     # with the camera on the other side the same pixels are not all explained
     other = expected_missing(heights, model_heights, calibration, config, Camera(30.0, -1))
     assert (other & occluded).sum() < (unseen & occluded).sum()
+
+
+# -- beside_higher ------------------------------------------------------------------------------------------------
+def test_beside_higher_reaches_in_from_a_higher_surface_at_the_outline(config):
+    model_heights = np.full((40, 40), np.nan)
+    model_heights[10:30, 10:30] = 15.0
+    footprint = np.isfinite(model_heights)
+    heights = np.full((40, 40), 10.0)                 # the floor around, lower
+    heights[10:30, 32:36] = 22.0                      # something higher, two pixels right of the outline
+    marked = beside_higher(heights, model_heights, footprint, config)
+    inside = marked & footprint
+    assert inside[10:30, 30 - (config.overhang_px - 2):30].all()     # reached in from column 32
+    assert not inside[:, :30 - (config.overhang_px - 2)].any()
+    # lower surfaces around, or higher ones farther off than the reach, mark nothing
+    assert not beside_higher(np.full((40, 40), 10.0), model_heights, footprint, config).any()
+    far = np.full((40, 40), 10.0)
+    far[10:30, 30 + config.overhang_px + 1:] = 22.0
+    assert not (beside_higher(far, model_heights, footprint, config) & footprint).any()
+
+
+def test_a_part_missing_beside_something_higher_is_shadowed(bolt, model, config):
+    # a bolt standing on its head, alone; then its head's edge on one side goes missing and, just
+    # outside, something higher shows: a neighbour that may lie over the edge unseen
+    head_down = np.diag([1.0, -1.0, -1.0, 1.0])
+    head_down[:3, 3] = (50.0, 50.0, FLOOR_MM + float(bolt.mesh.vertices[:, 2].max()))
+    _, heights, calibration = _scan(bolt, [head_down], IVC3DConfig().noise_free())
+    clean = verify_pose(heights, model, head_down, calibration, config, CAMERA)
+    assert clean.accepted and clean.shadowed < 0.01
+    footprint = clean.footprint
+    cols = np.flatnonzero(footprint.any(axis=0))
+    edge = footprint & (np.arange(footprint.shape[1]) >= cols.max() - 2)      # three columns at the right edge
+    leaning = heights.copy()
+    leaning[edge] = np.nan
+    beside = ~footprint & np.roll(edge, 3, axis=1)
+    leaning[beside] = np.nanmax(clean.model_heights) + 5.0
+    verdict = verify_pose(leaning, model, head_down, calibration, config, CAMERA)
+    assert verdict.shadowed > config.max_doubt
