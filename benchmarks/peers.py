@@ -45,15 +45,18 @@ import open3d as o3d
 import trimesh
 from tqdm import tqdm
 
-from database.build import DatabaseConfig
-from database.cache import cached_database
-from registration.locate import Locator
-from registration.match import match_pick
-from scanner.ivc3d import IVC3DConfig
-from scanner.parts import Part, bundled_bolt
-from scanner.scan import Scan
-from scanner.scene import Scene, SceneConfig, simulate_piles
-from scanner.spikes import remove_spikes
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.report import cpu_model  # noqa: E402
+from database.build import DatabaseConfig  # noqa: E402
+from database.cache import cached_database  # noqa: E402
+from registration.locate import Locator  # noqa: E402
+from registration.match import match_pick  # noqa: E402
+from scanner.ivc3d import IVC3DConfig  # noqa: E402
+from scanner.parts import Part, bundled_bolt  # noqa: E402
+from scanner.scan import Scan  # noqa: E402
+from scanner.scene import Scene, SceneConfig, simulate_piles  # noqa: E402
+from scanner.spikes import remove_spikes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 PEER_VENV = HERE / ".peer-venv"
@@ -592,15 +595,7 @@ def code_version() -> str:
 
 
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "open3d": o3d.__version__,
+    return {"nproc": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(), "open3d": o3d.__version__,
             "numpy": np.__version__, "platform": platform.platform()}
 
 

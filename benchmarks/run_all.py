@@ -15,7 +15,7 @@ HERE = Path(__file__).resolve().parent
 FULL = [
     ["build_speed.py"],
     ["locate_speed.py"],
-    ["accuracy.py", "--count", "30"],
+    ["accuracy.py", "--count", "50"],
     ["thesis_tests.py"],
     ["peers.py", "--scenes", "20"],
 ]

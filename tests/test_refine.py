@@ -10,7 +10,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from database.build import DatabaseConfig, build_database
-from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
 from registration.refine import ModelSurface, RefineConfig, align_outline, best_spin, guard_translation, refine_pose
@@ -21,23 +20,14 @@ from scanner.parts import Symmetry
 from scanner.scan import organized_points
 from scanner.scene import SceneConfig, scan_pile
 
-FLOOR_MM = 10.0
-RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip
+from poses import lying_pose
+
 HEX = Symmetry(np.array([0.0, 0.0, 1.0]), order=6)
 Z = np.array([0.0, 0.0, 1.0])
 
 
 def _rz(deg):
     return Rotation.from_euler("z", deg, degrees=True).as_matrix()
-
-
-def lying_pose(mesh, x, y, yaw_deg, roll_deg=0.0, tilt_deg=RESTING_TILT_DEG) -> np.ndarray:
-    """A bolt lying along yaw, turned by roll about its own axis, its lowest point on the floor."""
-    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix() @ _rz(roll_deg)
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = (x, y, FLOOR_MM - lowest_z(mesh, rotation))
-    return pose
 
 
 @pytest.fixture(scope="module")

@@ -6,20 +6,17 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 from skimage import measure
 
 from database.build import DatabaseConfig, build_database
-from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.segment import (SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge, crop_window,
                                   cut_below, depth_edges, label_regions, oversized_tops, reclaim_edges, segment_topmost)
 from scanner.calibration import Calibration
-from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
+from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 
-FLOOR_MM = 10.0  # the default bin's floor
-RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip: the head a little up
+from poses import FLOOR_MM, lying_pose, resting_on
 
 
 # -- reference: Matlab's bwmorph(bw, 'bridge') ---------------------------------------------------------------------
@@ -417,28 +414,6 @@ def segment_config(bolt):
     database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
                               part_name=bolt.name)
     return LocateConfig.for_database(database).segment
-
-
-def lying_pose(mesh, x, y, yaw_deg, tilt_deg=RESTING_TILT_DEG, floor=FLOOR_MM) -> np.ndarray:
-    """A bolt lying with its axis along yaw (head toward -y before the yaw), its lowest point on the floor."""
-    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix()  # Rz(yaw) Rx(90 + tilt)
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = (x, y, floor - lowest_z(mesh, rotation))
-    return pose
-
-
-def resting_on(mesh, lower: np.ndarray, upper: np.ndarray, clearance_mm: float = 0.05) -> np.ndarray:
-    """`upper` lifted until it clears the part at `lower`: it lies on it."""
-    import trimesh
-
-    below = raycasting_scene([mesh.copy().apply_transform(lower)])
-    points = trimesh.sample.sample_surface(mesh, 20000, seed=1)[0] @ upper[:3, :3].T + upper[:3, 3]
-    z, _, _ = cast_down(below, points[:, 0], points[:, 1], 200.0)
-    lift = float(np.nanmax(z - points[:, 2])) if np.isfinite(z).any() else 0.0
-    lifted = upper.copy()
-    lifted[2, 3] += max(lift, 0.0) + clearance_mm
-    return lifted
 
 
 NOISE_FREE = SceneConfig(parts=1, sensor=IVC3DConfig().noise_free())

@@ -7,39 +7,17 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from database.build import DatabaseConfig, build_database
-from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.verify import PosedModel, beside_higher, expected_missing, outline_continued, verify_pose
 from scanner.calibration import Calibration
-from scanner.ivc3d import IVC3DConfig, cast_down, raycasting_scene
+from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
 from scanner.shadows import Camera
 from scanner.spikes import SpikeConfig, remove_spikes
 
-FLOOR_MM = 10.0
-RESTING_TILT_DEG = -13.0  # a lying M8x16 rests on its head's rim and its shank's tip
+from poses import FLOOR_MM, lying_pose, resting_on
+
 CAMERA = Camera(30.0, 1)  # the default virtual IVC-3D's
-
-
-def lying_pose(mesh, x, y, yaw_deg, tilt_deg=RESTING_TILT_DEG) -> np.ndarray:
-    """A bolt lying along yaw, its lowest point on the floor."""
-    rotation = Rotation.from_euler("xz", [90.0 + tilt_deg, yaw_deg], degrees=True).as_matrix()
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = (x, y, FLOOR_MM - lowest_z(mesh, rotation))
-    return pose
-
-
-def resting_on(mesh, lower: np.ndarray, upper: np.ndarray, clearance_mm: float = 0.05) -> np.ndarray:
-    """`upper` lifted until it clears the part at `lower`: it lies on it."""
-    import trimesh
-
-    below = raycasting_scene([mesh.copy().apply_transform(lower)])
-    points = trimesh.sample.sample_surface(mesh, 20000, seed=1)[0] @ upper[:3, :3].T + upper[:3, 3]
-    z, _, _ = cast_down(below, points[:, 0], points[:, 1], 200.0)
-    lifted = upper.copy()
-    lifted[2, 3] += max(float(np.nanmax(z - points[:, 2])), 0.0) + clearance_mm
-    return lifted
 
 
 def _scan(bolt, poses, sensor, seed=2):
