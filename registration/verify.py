@@ -49,7 +49,9 @@ class VerifyConfig:
         Most fraction of the footprint something may lie on for a pick.
     max_doubt : float
         A pick covered, or shadowed by something higher close by, over more than this
-        fraction is doubtful: kept, but after picks that are not.
+        fraction is doubtful: kept, but after picks that are not. On the 400 development
+        piles every pick of a bolt something lay on was over 1.5 %, and so was a fifth
+        of the picks of free bolts: doubt costs a look further down, not a pick.
     min_measured : float
         Least fraction of the footprint the scan must show, for any verdict.
     edge_px : int
@@ -77,7 +79,7 @@ class VerifyConfig:
     min_confidence: float = 0.8
     sure_confidence: float = 0.97
     max_covered: float = 0.03
-    max_doubt: float = 0.03
+    max_doubt: float = 0.01
     min_measured: float = 0.3
     edge_px: int = 1
     steep_deg: float = 65.0

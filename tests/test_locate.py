@@ -178,6 +178,9 @@ ONCE_MISSED = [
                                                                       noise_sigma_mm=0.08))),
     # the free bolt was the fifth part from the top
     ("crowded", 14021, SceneConfig(parts=20, bin=Bin((50.0, 50.0), (60.0, 60.0)))),
+    # the first bolt found has 2 % of it under a neighbour's head, of which the scan shows half
+    ("touching, camera -y", 13, SceneConfig(parts=5, sensor=IVC3DConfig(camera_side=-1,
+                                                                         triangulation_angle_deg=31.7))),
 ]
 
 
