@@ -619,6 +619,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     python = os.path.relpath(sys.executable) if sys.executable.startswith(os.getcwd()) else sys.executable
     command = shlex.join([python, *sys.argv] if argv is None else [python, __file__, *argv])
+    command = command.replace(f"{HERE.parent}/", "")  # the script's path as run from the checkout
     count = 4 if args.quick else args.scenes
     started = datetime.now(timezone.utc)
     load_start = os.getloadavg()[0]
