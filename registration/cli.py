@@ -308,11 +308,17 @@ def demo(out_dir, seed):
 
     from registration.demo import run_demo
 
-    with tqdm(desc="database", unit="template", leave=False) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done)
+    bars = []  # a bar only if the database is built, not when the cache has it
+
+    def progress(rendered: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc="database", unit="template", leave=False))
+        bars[0].update(rendered)
+    try:
         report = run_demo(out_dir, seed, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
     for line in report.lines():
         click.echo(line)
 
