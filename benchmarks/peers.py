@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.report import cpu_model  # noqa: E402
+from benchmarks.report import cpu_model, in_checkout  # noqa: E402
 from database.build import DatabaseConfig  # noqa: E402
 from database.cache import cached_database  # noqa: E402
 from registration.locate import Locator  # noqa: E402
@@ -618,8 +618,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     python = os.path.relpath(sys.executable) if sys.executable.startswith(os.getcwd()) else sys.executable
-    command = shlex.join([python, *sys.argv] if argv is None else [python, __file__, *argv])
-    command = command.replace(f"{HERE.parent}/", "")  # the script's path as run from the checkout
+    command = in_checkout(shlex.join([python, *sys.argv] if argv is None else [python, __file__, *argv]))
     count = 4 if args.quick else args.scenes
     started = datetime.now(timezone.utc)
     load_start = os.getloadavg()[0]

@@ -27,7 +27,7 @@ from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
-from .verify import PosedModel, VerifyConfig, verify_pose
+from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
 
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
@@ -296,9 +296,8 @@ class Locator:
             return np.zeros((0, 3))
         heights = state.heights[window]
         near = ndimage.binary_dilation(footprint, iterations=self.config.source_margin_px)
-        _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
         close = (near & np.isfinite(heights) & ~state.exclude[window]
-                 & (np.abs(heights - model[r, c]) <= self.config.source_depth_mm))
+                 & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
 
     def doubtful(self, pick: PoseEstimate) -> bool:

@@ -260,7 +260,7 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     scan, model, inside = heights[window], model_heights[window], footprint[window]
     seen = np.isfinite(scan)
     edges = depth_edges(scan, edge_jump_mm) | (seen & ndimage.binary_dilation(~seen, np.ones((3, 3), bool)))
-    border = inside & ~ndimage.binary_erosion(inside) & np.isfinite(scan) & (np.abs(scan - model) <= agree_mm)
+    border = inside & ~ndimage.binary_erosion(inside) & seen & (np.abs(scan - model) <= agree_mm)
     if border.sum() < OUTLINE_MIN_PIXELS or not edges.any():
         return pose
     distance = ndimage.distance_transform_edt(~edges, sampling=(calibration.y_pitch_mm, calibration.x_pitch_mm))

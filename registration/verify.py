@@ -198,17 +198,19 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     agree = int((np.abs(difference) <= config.agree_mm).sum())
     above = int((difference > config.agree_mm).sum())
     below = int((difference < -config.agree_mm).sum())
+    edge = edge_heights(model_heights) if footprint.any() else None
     unexplained = shadowed = 0
     if camera is not None:
         unseen = expected_missing(heights, model_heights, calibration, config, camera)
         unexplained = int((judged & ~scanned & ~unseen).sum())
-        # missing because something else, higher, stands in the camera's way: it may lie on the part
+        # missing because something else, higher, stands in the camera's way or beside the outline:
+        # it may lie on the part
         others = np.where(footprint, np.nan, heights)
         by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)
-        shadowed = int((judged & ~scanned & (by_others | beside_higher(heights, model_heights, footprint,
-                                                                      config))).sum())
+        beside = beside_higher(heights, model_heights, footprint, config, edge)
+        shadowed = int((judged & ~scanned & (by_others | beside)).sum())
     n = max(agree + above + below + unexplained, 1)
-    continued = outline_continued(heights, model_heights, footprint, config)
+    continued = outline_continued(heights, model_heights, footprint, config, edge)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
     confidence, covered = agree / n, above / n
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
@@ -231,17 +233,23 @@ def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration
     return hidden | (grazing & np.isfinite(model_heights))
 
 
+def edge_heights(model_heights: np.ndarray) -> np.ndarray:
+    """(H, W): everywhere, the model's height at the nearest pixel of its footprint (its finite pixels)."""
+    _, (r, c) = ndimage.distance_transform_edt(~np.isfinite(model_heights), return_indices=True)
+    return model_heights[r, c]
+
+
 def beside_higher(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
-                  config: VerifyConfig) -> np.ndarray:
+                  config: VerifyConfig, edge: np.ndarray | None = None) -> np.ndarray:
     """Pixels within `overhang_px` of a surface outside the footprint, as close to it, that stands above the model's edge.
 
     Something higher that reaches the outline may lie over the part's edge where the
     scan is missing (a bolt leaning on the head of a standing one, in the shadow of its shank).
+    `edge` is `edge_heights(model_heights)`, if already at hand.
     """
     if not footprint.any():
         return np.zeros(footprint.shape, bool)
-    _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
-    edge = model_heights[r, c]
+    edge = edge_heights(model_heights) if edge is None else edge
     near = ndimage.binary_dilation(footprint, iterations=config.overhang_px) & ~footprint & np.isfinite(heights)
     higher = np.zeros(footprint.shape, bool)
     higher[near] = heights[near] > edge[near] + config.agree_mm
@@ -249,8 +257,9 @@ def beside_higher(heights: np.ndarray, model_heights: np.ndarray, footprint: np.
 
 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
-                      config: VerifyConfig) -> float:
-    """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height."""
+                      config: VerifyConfig, edge: np.ndarray | None = None) -> float:
+    """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height
+    (`edge`: `edge_heights(model_heights)`, if already at hand)."""
     if not footprint.any():
         return 0.0
     inside = ndimage.binary_dilation(footprint, iterations=config.ring_gap_px) if config.ring_gap_px else footprint
@@ -258,6 +267,5 @@ def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint:
     ring = around & np.isfinite(heights)
     if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0
-    _, (r, c) = ndimage.distance_transform_edt(~footprint, return_indices=True)
-    edge = model_heights[r, c]
+    edge = edge_heights(model_heights) if edge is None else edge
     return float((np.abs(heights[ring] - edge[ring]) <= config.agree_mm).mean())
