@@ -74,12 +74,57 @@ class Bin:
                 "wall_thickness_mm": self.wall_thickness_mm}
 
     @classmethod
+    def from_dict(cls, data: dict, source: str = "bin") -> "Bin":
+        """A bin from DESIGN.md's JSON form; every size finite and positive, or a `ValueError` naming `source`."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: a bin is a JSON object with inner_size_mm, centre_mm, floor_z_mm, "
+                             "wall_height_mm and wall_thickness_mm")
+        unknown = sorted(set(data) - set(BIN_FIELDS))
+        if unknown:
+            raise ValueError(f"{source}: unknown bin field {unknown[0]!r}; known: {', '.join(BIN_FIELDS)}")
+        values = {}
+        for name, (size, default) in BIN_FIELDS.items():
+            value = data.get(name, default)
+            if value is None:
+                raise ValueError(f"{source}: the bin needs {name}")
+            try:
+                array = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                array = np.array(np.nan)
+            if array.shape != ((size,) if size > 1 else ()) or not np.isfinite(array).all():
+                raise ValueError(f"{source}: {name} must be {'two numbers' if size > 1 else 'a number'}, "
+                                 f"got {value!r}")
+            positive = name != "centre_mm" and name != "floor_z_mm"
+            if positive and not (array > 0).all():
+                raise ValueError(f"{source}: {name} must be positive, got {value!r}")
+            values[name] = tuple(float(v) for v in array) if array.ndim else float(array)
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path) -> "Bin":
+        """Read a bin JSON file (DESIGN.md, "Bin, gripper and pick points")."""
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not a bin JSON file ({exc})") from None
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
     def for_field_of_view(cls, extent_mm: tuple[float, float], floor_z_mm: float = 10.0,
                           wall_thickness_mm: float = 4.0, wall_height_mm: float = 35.0) -> "Bin":
         """The largest bin, walls included, that the scanner's field of view shows whole."""
         fx, fy = extent_mm
         margin = 2 * wall_thickness_mm + 2.0  # a little floor shows outside the walls
         return cls((fx / 2, fy / 2), (fx - margin, fy - margin), floor_z_mm, wall_height_mm, wall_thickness_mm)
+
+
+# The bin's JSON fields: (number of values, default or None where required).
+BIN_FIELDS = {"inner_size_mm": (2, None), "centre_mm": (2, None), "floor_z_mm": (1, None),
+              "wall_height_mm": (1, None), "wall_thickness_mm": (1, 4.0)}
 
 
 @dataclass(frozen=True)
