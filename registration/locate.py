@@ -18,6 +18,7 @@ import numpy as np
 from scipy import ndimage
 
 from database.store import TemplateDatabase
+from scanner.pile import Bin
 from scanner.scan import Scan, ScanError, organized_points, pixel_coordinates
 from scanner.shadows import Camera, estimate_camera
 from scanner.spikes import SpikeConfig, remove_spikes
@@ -56,6 +57,9 @@ class LocateConfig:
     camera : Camera or None
         The scanner's triangulation angle and camera side; None reads them off each
         scan's shadows (`scanner.shadows.estimate_camera`).
+    bin : Bin or None
+        The bin, in the scanner frame (`scanner.pile.Bin`, ``--bin``): its walls and rim
+        are never a part. None: a rim is estimated from the scan.
     source_depth_mm : float
         Scan pixels farther than this from the rough model's surface are not given to ICP.
     source_margin_px : int
@@ -71,6 +75,7 @@ class LocateConfig:
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
+    bin: Bin | None = None
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
 

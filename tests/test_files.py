@@ -1,0 +1,53 @@
+"""The writing discipline: atomic replacement, inputs refused as outputs, errors that name the path."""
+
+import os
+
+import pytest
+
+from scanner.files import OutputError, atomic_output, refuse_inputs_as_outputs, write_text_atomic
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "results.jsonl"
+    path.write_text("old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_output(path, "w") as handle:
+            handle.write("half a ne")
+            raise RuntimeError("killed")
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.jsonl"]
+
+
+def test_a_whole_write_replaces_the_file(tmp_path):
+    path = tmp_path / "deep" / "db.npz"
+    with atomic_output(path) as handle:
+        handle.write(b"\x00\x01")
+    assert path.read_bytes() == b"\x00\x01"
+    assert write_text_atomic(path, "x").read_text() == "x"
+
+
+def test_an_output_that_is_an_input_is_refused_by_any_spelling(tmp_path):
+    scan = tmp_path / "s.png"
+    scan.write_bytes(b"png")
+    link = tmp_path / "link.png"
+    os.symlink(scan, link)
+    with pytest.raises(ValueError, match="the output is also an input"):
+        refuse_inputs_as_outputs([tmp_path / "new.jsonl", link], [scan, None])
+    refuse_inputs_as_outputs([tmp_path / "new.jsonl", None], [scan])  # a new file is no input
+
+
+def test_unwritable_places_are_named(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(OutputError, match="file/out.json: cannot write"):
+        write_text_atomic(blocker / "out.json", "{}")
+    with pytest.raises(OutputError, match="is a folder"):
+        write_text_atomic(tmp_path, "{}")
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_full_disk_is_an_output_error(tmp_path):
+    # a device is written to, not replaced by a regular file (as root, a rename would replace it)
+    with pytest.raises(OutputError, match="/dev/full: cannot write"):
+        write_text_atomic("/dev/full", "x" * 10)
+    assert not os.path.isfile("/dev/full")
