@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -17,7 +17,9 @@ from scanner.parts import Symmetry
 from .mesh import mesh_sha256
 from scanner.shadows import Camera
 
-from .render import TemplateGrid, render_templates
+from .budget import (AUTO_STEP_INCREMENT_DEG as AUTO_STEP_FIX_DEG, MAX_AUTO_STEP_DEG, SAMPLE_STEP_DEG, DatabaseBudget, DatabasePlan, TemplateCost, choose_step, count_orientations,
+                     plan_database, render_compact)
+from .render import TemplateGrid
 from .revolve import surface_of_revolution
 from .sampling import detect_symmetry, grid_rotations, so3_rotations
 from .store import TemplateDatabase
@@ -31,8 +33,9 @@ class DatabaseConfig:
 
     Attributes
     ----------
-    step_deg : float
-        Angular step of the orientation sampling (thesis: 10 or 5 degrees).
+    step_deg : float or "auto"
+        Angular step of the orientation sampling (thesis: 10 or 5 degrees); "auto" chooses
+        it from the part's size, the pixel pitch and `budget` (`database.budget.choose_step`).
     sampling : "grid", "so3" or "auto"
         The thesis's two-angle grid (parts symmetric about their z axis), a general
         near-uniform SO(3) sampling, or: the grid for a continuously symmetric part,
@@ -45,18 +48,21 @@ class DatabaseConfig:
         The scanner's camera: render what it sees (its shadows) rather than the full top view.
     margin_px : int
         Empty pixels around the part's circumscribed disc in every template.
+    budget : DatabaseBudget
+        What the database may cost (file, memory); "auto" keeps to it.
     """
 
-    step_deg: float = 5.0
+    step_deg: float | Literal["auto"] = "auto"
     sampling: Literal["grid", "so3", "auto"] = "auto"
     symmetry: Symmetry | None = None
     symmetry_tolerance_mm: float = 0.05
     occlusion: Camera | None = None
     margin_px: int = 2
+    budget: DatabaseBudget = field(default_factory=DatabaseBudget)
 
 
 def build_database(mesh, calibration: Calibration | None = None, config: DatabaseConfig | None = None,
-                   part_name: str = "part", progress=None) -> TemplateDatabase:
+                   part_name: str = "part", progress=None, check=None) -> TemplateDatabase:
     """Render the depth templates of `mesh` over a set of orientations.
 
     Parameters
@@ -69,6 +75,10 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     part_name : str
     progress : callable, optional
         Called as ``progress(done, total)`` after each batch of templates.
+    check : callable, optional
+        Called as ``check(plan)`` with the `database.budget.DatabasePlan` before anything
+        is rendered; it may raise to refuse the build. Default: log a warning if the
+        plan has problems.
 
     Returns
     -------
@@ -79,16 +89,23 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     mesh_symmetry = detect_symmetry(mesh, config.symmetry_tolerance_mm)
     symmetry = config.symmetry or mesh_symmetry
     sampling = choose_sampling(config.sampling, symmetry)
-    rotations = sample_orientations(sampling, config.step_deg, symmetry)
     grid = TemplateGrid.for_part(float(np.linalg.norm(mesh.vertices, axis=1).max()), calibration, config.margin_px)
-    log.info("rendering %d templates of %s (%s, %g deg) on a %d x %d grid", len(rotations), part_name, sampling,
-             config.step_deg, *grid.shape)
     shape, template_mesh = template_surface(mesh, symmetry, mesh_symmetry)
-    templates = render_templates(shape, rotations, grid, config.occlusion, progress)
+    plan, rotations = plan_build(shape, sampling, symmetry, grid, calibration, config)
+    if check is not None:
+        check(plan)
+    elif plan.problems():
+        log.warning("building anyway: %s", "; ".join(plan.problems()))
+    if rotations is None:
+        rotations = sample_orientations(sampling, plan.step.step_deg, symmetry)
+    log.info("rendering %d templates of %s (%s, %s) on a %d x %d grid", len(rotations), part_name, sampling,
+             plan.step.reason, *grid.shape)
+    templates, origin_z = render_compact(shape, rotations, grid, calibration.z_scale_mm, config.occlusion, progress)
     header = {
         "part": part_name,
         "mesh_sha256": mesh_sha256(mesh),
-        "sampling": {"kind": sampling, "step_deg": config.step_deg},
+        "sampling": {"kind": sampling, "step_deg": plan.step.step_deg},
+        "step_choice": plan.step.reason,
         "symmetry": symmetry.to_dict(),
         # The mesh's exact symmetry, which may be less than the one sampled (the bolt's hex head).
         "mesh_symmetry": mesh_symmetry.to_dict(),
@@ -99,7 +116,7 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
         "template_mesh": template_mesh,
     }
     origin_px = np.tile(np.array(grid.centre_px, dtype=float), (len(rotations), 1))
-    return TemplateDatabase(rotations, templates.depth, templates.mask, origin_px, templates.origin_z,
+    return TemplateDatabase(rotations, templates, origin_px, origin_z,
                             np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64),
                             calibration, header)
 
@@ -133,3 +150,43 @@ def sample_orientations(sampling: str, step_deg: float, symmetry: Symmetry) -> n
     if sampling == "grid":
         return grid_rotations(step_deg)
     return so3_rotations(step_deg, symmetry)
+
+
+# Beyond this many templates (estimated) the rotations are not sampled before the build is allowed:
+# sampling SO(3) itself would take minutes.
+SAMPLE_BEFORE_CHECK_MAX = 500_000
+
+
+def plan_build(mesh, sampling: str, symmetry: Symmetry, grid: TemplateGrid, calibration: Calibration,
+               config: DatabaseConfig) -> tuple[DatabasePlan, np.ndarray | None]:
+    """The step (given, or chosen by `database.budget.choose_step`) and what the build will cost.
+
+    The cost of a template is measured on a few rendered ones; the count is that of the
+    sampling itself, sampled here unless it is too large to sample quickly.
+
+    Returns
+    -------
+    plan : DatabasePlan
+    rotations : (K, 3, 3) ndarray or None
+        The sampled rotations, or None if there were too many to sample before the check.
+    """
+    radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
+    pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    cost = TemplateCost.measure(mesh, sample_orientations(sampling, SAMPLE_STEP_DEG, symmetry), grid,
+                                calibration.z_scale_mm)
+
+    def count_at(step_deg: float) -> int:
+        return count_orientations(sampling, step_deg, symmetry)
+
+    step = choose_step(config.step_deg, radius, pitch, count_at, cost, grid.shape, config.budget)
+    while True:
+        count, rotations = count_at(step.step_deg), None
+        if count <= SAMPLE_BEFORE_CHECK_MAX:
+            rotations = sample_orientations(sampling, step.step_deg, symmetry)
+            count = len(rotations)
+        plan = plan_database(step, count, cost, grid.shape, config.budget)
+        # the count rule may lag behind the sampling: where the real count is over the budget, go coarser
+        if not (step.automatic and plan.problems() and step.step_deg + AUTO_STEP_FIX_DEG <= MAX_AUTO_STEP_DEG):
+            return plan, rotations
+        step = replace(step, step_deg=step.step_deg + AUTO_STEP_FIX_DEG,
+                       reason=f"{step.reason}; {step.step_deg + AUTO_STEP_FIX_DEG:g} deg for the real count")

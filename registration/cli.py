@@ -7,6 +7,7 @@ on stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -149,14 +150,31 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
 
 
 # --------------------------------------------------------------------------- database
+class StepType(click.ParamType):
+    """``--step``: "auto" or a number of degrees in (0, 90]."""
+
+    name = "auto|degrees"
+    degrees = click.FloatRange(min=0, max=90, min_open=True)
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and value.strip().lower() == "auto":
+            return "auto"
+        step = self.degrees.convert(value, param, ctx)
+        if not math.isfinite(step):
+            self.fail(f"{value!r} is not a finite number of degrees", param, ctx)
+        return step
+
+
 @main.command("build-db")
 @click.argument("model", required=False, type=click.Path(dir_okay=False))
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Database file to write (.npz).")
 @click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
               help="The scanner's calibration JSON: sets the templates' pixel pitch (default: the thesis's).")
-@click.option("--step", "step_deg", default=5.0, show_default=True,
-              type=click.FloatRange(min=0, max=90, min_open=True),
-              help="Angular step in degrees (10: about the thesis's 690 templates, 5: its 2600).")
+@click.option("--step", "step_deg", default="auto", show_default=True, type=StepType(),
+              help="Angular step in degrees (10: about the thesis's 690 templates for the bolt, 5: its 2600), "
+                   "or auto: from the part's size, the pixel pitch and the memory budget (said before the build).")
+@click.option("--force", is_flag=True,
+              help="Build even a database over the budget (file, memory) or at a step finer than a pixel.")
 @click.option("--sampling", type=click.Choice(["auto", "grid", "so3"]), default="auto", show_default=True,
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
 @click.option("--symmetry", default="auto", show_default=True,
@@ -170,9 +188,13 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
               help="Triangulation angle, for --occlusion.")
 @click.option("--camera-side", type=click.Choice(["+y", "-y"]), default="+y", show_default=True,
               help="Camera side, for --occlusion.")
-def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, scale, occlusion, angle_deg,
+def build_db(model, out, calibration_path, step_deg, force, sampling, symmetry, axis, scale, occlusion, angle_deg,
              camera_side):
-    """Build the pose reference database of depth templates from a part's mesh (default: the bundled bolt)."""
+    """Build the pose reference database of depth templates from a part's mesh (default: the bundled bolt).
+
+    Before rendering it says the step it chose and why, the template count, the file size
+    and the memory locate will need, and refuses (unless --force) a database over the budget.
+    """
     from tqdm import tqdm
 
     from database.build import DatabaseConfig, build_database
@@ -184,15 +206,34 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
         symmetry=_parse_symmetry(symmetry, axis, declared),
         occlusion=Camera(angle_deg, 1 if camera_side == "+y" else -1) if occlusion else None)
     calibration = load_calibration(calibration_path) or Calibration()
-    with tqdm(desc="build-db", unit="template") as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done)
-        db = build_database(mesh, calibration, config, part_name=name, progress=progress)
+    bar = None
+
+    def check(plan) -> None:
+        click.echo(f"build-db: {name}: {plan.step.reason}")
+        click.echo(f"build-db: {plan.summary()}")
+        problems = plan.problems()
+        if problems and not force:
+            raise UserError(f"build-db {name}: {plan.templates} templates at {plan.step.step_deg:g} deg: "
+                            f"{'; '.join(problems)}; add --force to build it anyway, or choose a coarser --step")
+        for problem in problems:
+            click.echo(f"build-db: --force: building anyway: {problem}")
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(desc="build-db", unit="template", total=total)
+        bar.update(done)
+
+    try:
+        db = build_database(mesh, calibration, config, part_name=name, progress=progress, check=check)
+    finally:
+        if bar is not None:
+            bar.close()
     db.save(out)
-    kind = db.header["sampling"]["kind"]
-    click.echo(f"wrote {out}: {len(db)} templates of {name} ({kind}, {step_deg:g} deg), "
-               f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.header['symmetry']}")
+    kind, step = db.header["sampling"]["kind"], db.header["sampling"]["step_deg"]
+    click.echo(f"wrote {out}: {len(db)} templates of {name} ({kind}, {step:g} deg), "
+               f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.header['symmetry']}, "
+               f"{Path(out).stat().st_size / 1e6:.3g} MB")
 
 
 @main.command("show-db")

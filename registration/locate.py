@@ -88,7 +88,7 @@ class LocateConfig:
         step = float(database.header.get("sampling", {}).get("step_deg", 5.0))
         config = cls(
             spikes=SpikeConfig(),
-            segment=SegmentConfig.for_part(diameter, database.mask.reshape(len(database), -1).sum(axis=1),
+            segment=SegmentConfig.for_part(diameter, database.template_areas,
                                            calibration),
             rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
@@ -165,7 +165,8 @@ class Locator:
     def __init__(self, database: TemplateDatabase, config: LocateConfig | None = None):
         self.database = database
         self.config = config or LocateConfig.for_database(database)
-        self.index = TemplateIndex.build(database, self.config.rough.coarse_factor)
+        self.index = TemplateIndex.build(database, self.config.rough.coarse_factor,
+                                        memory_limit_bytes=self.config.rough.memory_limit_bytes)
         mesh = database.mesh
         pitch = min(database.calibration.x_pitch_mm, database.calibration.y_pitch_mm)
         self.surface = ModelSurface(mesh, spacing_mm=pitch)

@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from database.store import TemplateDatabase
+from database.store import (SEARCH_BLOCK_BYTES_MAX, CompactTemplates, DatabaseError, TemplateDatabase, format_bytes,
+                            machine_memory_bytes)
 from scanner.calibration import Calibration
 
 # Share of a pooled template block that must lie inside the template's inner mask, or outline.
@@ -49,6 +50,20 @@ TRUNCATION_ROUNDS = 2
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
+# Memory of the coarse search: one block of templates at a time, at most this share of the machine's
+# memory (and SEARCH_BLOCK_BYTES_MAX), at least SEARCH_BLOCK_BYTES_MIN.
+SEARCH_BLOCK_SHARE = 1 / 64
+SEARCH_BLOCK_BYTES_MIN = 16 * 2**20
+# Working bytes per score (template x placement) in `placement_error`, measured with tracemalloc.
+BYTES_PER_SCORE = 160
+# The search's index and one block may take at most this share of the machine's memory.
+SEARCH_MEMORY_SHARE = 0.5
+# Dense templates expanded at once while the index is built.
+INDEX_CHUNK_BYTES = 32 * 2**20
+# BLAS sums a small matrix product in another order than a large one: every product of the coarse
+# search is padded to at least this many multiply-adds, so that a template's sums do not depend on
+# the block it is scored in (tests/test_memory.py checks blocks of 1, 7 and all templates).
+EXACT_PRODUCT_MIN_WORK = 8_000_000
 
 
 @dataclass(frozen=True)
@@ -73,6 +88,12 @@ class RoughConfig:
         At full resolution a pixel's height residual counts at most this much.
     min_iou : float
         A placement must overlap the candidate at least this much (intersection over union).
+    block_templates : int or None
+        Templates the coarse search scores at once; None: as many as fit in
+        `search_block_bytes` (the answer is the same whatever the block).
+    memory_limit_bytes : int or None
+        Memory the search's index and one block may take; None: half the machine's. A
+        database that needs more is refused when the index is built.
     """
 
     coarse_factor: int = 4
@@ -83,6 +104,8 @@ class RoughConfig:
     distinct_deg: float = 10.0
     robust_mm: float = 2.0
     min_iou: float = 0.25
+    block_templates: int | None = None
+    memory_limit_bytes: int | None = None
 
 
 @dataclass
@@ -135,35 +158,66 @@ class TemplateStack:
     order: np.ndarray | None = None
 
     @classmethod
-    def of(cls, depth: np.ndarray, mask: np.ndarray, inner: np.ndarray | None = None) -> "TemplateStack":
-        """Stack (K, ...) templates, their masks and (optionally) their inner masks."""
+    def of(cls, depth: np.ndarray, mask: np.ndarray, inner: np.ndarray | None = None,
+           with_order: bool = True) -> "TemplateStack":
+        """Stack (K, ...) templates, their masks and (optionally) their inner masks.
+
+        `values` is a view of `weights`; `order` (for `truncated_depth_error`) is left
+        out without `with_order`.
+        """
         k = len(depth)
         inner = mask if inner is None else inner
         m = inner.reshape(k, -1).astype(np.float32)
         t = np.where(inner, depth, 0.0).reshape(k, -1).astype(np.float32)
         outline = mask.reshape(k, -1).astype(np.float32)
-        inner_flat = inner.reshape(k, -1)
-        longest = max(int(inner_flat.sum(axis=1).max()), 1)
-        order = np.argsort(~inner_flat, axis=1, kind="stable")[:, :longest]   # each template's inner pixels first
-        return cls(np.stack([m, t, t * t]), np.stack([m, t]), outline, outline.sum(axis=1), order)
+        weights = np.stack([m, t, t * t])
+        order = inner_order(weights[0] > 0) if with_order else None
+        return cls(weights, weights[:2], outline, outline.sum(axis=1), order)
 
     @classmethod
     def eroded(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int) -> "TemplateStack":
         """Stack templates whose heights count only `edge_px` or more pixels inside their outline."""
         if edge_px <= 0:
             return cls.of(depth, mask)
-        structure = np.zeros((3, 3, 3), bool)
-        structure[1] = ndimage.generate_binary_structure(2, 1)  # erode each template on its own
-        inner = ndimage.binary_erosion(mask, structure=structure, iterations=edge_px)
-        return cls.of(depth, mask, inner)
+        return cls.of(depth, mask, inner_masks(mask, edge_px))
 
     def __len__(self) -> int:
         return self.weights.shape[1]
 
-    def subset(self, index: np.ndarray) -> "TemplateStack":
+    def subset(self, index: np.ndarray | slice) -> "TemplateStack":
         """The stack of templates `index` only."""
-        return TemplateStack(self.weights[:, index], self.values[:, index], self.outline[index], self.area[index],
+        weights = self.weights[:, index]
+        return TemplateStack(weights, weights[:2], self.outline[index], self.area[index],
                              None if self.order is None else self.order[index])
+
+
+def inner_masks(mask: np.ndarray, edge_px: int) -> np.ndarray:
+    """Each (K, h, w) template's mask eroded by `edge_px` pixels, each template on its own."""
+    if edge_px <= 0:
+        return mask
+    structure = np.zeros((3, 3, 3), bool)
+    structure[1] = ndimage.generate_binary_structure(2, 1)
+    return ndimage.binary_erosion(mask, structure=structure, iterations=edge_px)
+
+
+def inner_order(inner: np.ndarray) -> np.ndarray:
+    """(K, L) pixel indices of each flattened template, its `inner` pixels first, L the most of any."""
+    longest = max(int(inner.sum(axis=1).max(initial=0)), 1)
+    return np.argsort(~inner, axis=1, kind="stable")[:, :longest]
+
+
+def exact_product(rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """``rows @ columns.T`` with every row's sums independent of how many rows there are.
+
+    BLAS picks its kernel, and so the order of a row's sums, by the size of the product;
+    padding `rows` with zero rows up to `EXACT_PRODUCT_MIN_WORK` multiply-adds keeps it
+    on the kernel of large products, whose rows do not depend on one another.
+    """
+    m, p = rows.shape
+    least = math.ceil(EXACT_PRODUCT_MIN_WORK / max(p * len(columns), 1))
+    if m < least:
+        rows = np.concatenate([rows, np.zeros((least - m, p), rows.dtype)])
+    return (rows @ columns.T)[:m]
 
 
 def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, extra: np.ndarray | None = None,
@@ -203,8 +257,8 @@ def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, ext
     pixel_sets = np.concatenate([x.astype(np.float32) for x in sets], axis=-2)
     scan_sets = np.concatenate([s, s * s], axis=-2)
     if patches.ndim == 2:  # shared placements: two large matrix products
-        counts = (stack.weights.reshape(3 * k, -1) @ pixel_sets.T).reshape(3, k, -1)
-        sums = (stack.values.reshape(2 * k, -1) @ scan_sets.T).reshape(2, k, -1)
+        counts = exact_product(stack.weights.reshape(3 * k, -1), pixel_sets).reshape(3, k, -1)
+        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
     else:                  # each template's own placements
         counts = np.einsum("gkp,ksp->gks", stack.weights, pixel_sets)
         sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
@@ -277,11 +331,12 @@ class TemplatePixels:
     depth: np.ndarray
 
     @classmethod
-    def of(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int) -> "TemplatePixels":
-        inner = TemplateStack.eroded(depth, mask, edge_px).weights[0].reshape(mask.shape) > 0
+    def of(cls, depth: np.ndarray, mask: np.ndarray, edge_px: int, longest: int | None = None) -> "TemplatePixels":
+        """The footprints of (K, h, w) templates, padded to `longest` pixels (default: the most of any)."""
+        inner = inner_masks(mask, edge_px)
         k, w = len(mask), mask.shape[2]
         flat = mask.reshape(k, -1)
-        longest = max(int(flat.sum(axis=1).max()), 1)
+        longest = max(int(flat.sum(axis=1).max()), 1) if longest is None else longest
         order = np.argsort(~flat, axis=1, kind="stable")[:, :longest]
         used = np.take_along_axis(flat, order, axis=1)
         return cls(order // w, order % w, used, np.take_along_axis(inner.reshape(k, -1), order, axis=1) & used,
@@ -292,12 +347,33 @@ class TemplatePixels:
                               self.depth[index])
 
 
+@dataclass(frozen=True)
+class StoredFootprints:
+    """`TemplatePixels` read from the compact store on demand, for the few templates the fine search takes.
+
+    Padded to the longest footprint of the whole database, so that a template's sums are
+    those of a `TemplatePixels` of all templates.
+    """
+
+    templates: CompactTemplates
+    edge_px: int
+
+    @property
+    def longest(self) -> int:
+        return max(int(self.templates.areas.max(initial=0)), 1)
+
+    def subset(self, index: np.ndarray) -> TemplatePixels:
+        depth, mask = self.templates.dense(np.asarray(index, dtype=int))
+        return TemplatePixels.of(depth, mask, self.edge_px, self.longest)
+
+
 @dataclass
 class TemplateIndex:
-    """A database's templates flattened for the search, at full and at coarse resolution.
+    """A database's templates flattened for the search, at coarse resolution.
 
-    Built once per database (`TemplateIndex.build`); the coarse templates are the
-    full ones pooled by `factor`.
+    Built once per database (`TemplateIndex.build`): the coarse templates are the full
+    ones pooled by `factor`, built a chunk at a time from the compact store; the fine
+    search reads each template's own pixels from the store (`StoredFootprints`).
     """
 
     database: TemplateDatabase
@@ -306,16 +382,54 @@ class TemplateIndex:
     coarse_shape: tuple[int, int]
     edge_px: int = 1
     view: np.ndarray | None = None
-    pixels: TemplatePixels | None = None
+    pixels: TemplatePixels | StoredFootprints | None = None
 
     @classmethod
-    def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1) -> "TemplateIndex":
-        full = TemplateStack.eroded(database.depth, database.mask, edge_px)
-        inner = full.weights[0].reshape(database.mask.shape) > 0
-        depth, inner_mask = pool(database.depth, inner, factor, INNER_BLOCK_SHARE)
-        _, mask = pool(database.depth, database.mask, factor, OUTLINE_BLOCK_SHARE)
-        return cls(database, factor, TemplateStack.of(depth, mask, inner_mask & mask), depth.shape[1:], edge_px,
-                   view_ids(database), TemplatePixels.of(database.depth, database.mask, edge_px))
+    def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1,
+              memory_limit_bytes: int | None = None) -> "TemplateIndex":
+        """Pool and flatten every template; refuse (`DatabaseError`) a database whose index would not fit."""
+        check_search_memory(database, factor, memory_limit_bytes)
+        h, w = database.template_shape
+        coarse_shape = (h // factor, w // factor)
+        k, p = len(database), coarse_shape[0] * coarse_shape[1]
+        weights = np.empty((3, k, p), np.float32)
+        outline = np.empty((k, p), np.float32)
+        for first, depth, mask in database.templates.chunks(max(1, INDEX_CHUNK_BYTES // (8 * h * w))):
+            chunk = coarse_templates(depth, mask, factor, edge_px)
+            weights[:, first:first + len(depth)] = chunk.weights
+            outline[first:first + len(depth)] = chunk.outline
+        database.templates.release()  # read once: the fine search pages in the few templates it needs
+        coarse = TemplateStack(weights, weights[:2], outline, outline.sum(axis=1))
+        return cls(database, factor, coarse, coarse_shape, edge_px, view_ids(database),
+                   StoredFootprints(database.templates, edge_px))
+
+
+def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: int) -> TemplateStack:
+    """(K, h, w) templates pooled by `factor`: heights over their inner masks, and their outlines."""
+    inner = inner_masks(mask, edge_px)
+    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE)
+    _, outline = pool(depth, mask, factor, OUTLINE_BLOCK_SHARE)
+    return TemplateStack.of(pooled, outline, inner_mask & outline, with_order=False)
+
+
+def search_block_bytes() -> int:
+    """Working memory of one block of the coarse search: a share of the machine's memory, within bounds."""
+    return int(min(SEARCH_BLOCK_BYTES_MAX, max(SEARCH_BLOCK_BYTES_MIN, SEARCH_BLOCK_SHARE * machine_memory_bytes())))
+
+
+def check_search_memory(database: TemplateDatabase, factor: int, limit_bytes: int | None = None) -> None:
+    """Refuse a database whose search index (and one block of the coarse search) would not fit in memory."""
+    total = machine_memory_bytes()
+    limit = int(SEARCH_MEMORY_SHARE * total) if limit_bytes is None else int(limit_bytes)
+    need = database.search_bytes(factor) + search_block_bytes()
+    if need > limit:
+        h, w = database.template_shape
+        where = (f"half of this machine's {format_bytes(total)}" if limit_bytes is None
+                 else "the limit set")
+        raise DatabaseError(
+            f"{database.source}: {len(database)} templates of {h} x {w} px need about {format_bytes(need)} "
+            f"of memory for the search, more than {format_bytes(limit)} ({where}); rebuild the database "
+            "with a coarser step (binpick build-db --step auto chooses one that fits), or use a larger machine")
 
 
 def view_ids(database: TemplateDatabase) -> np.ndarray:
@@ -428,9 +542,16 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
     steps = (2 * reach[0] // f + 1, 2 * reach[1] // f + 1)
     grid = np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
     values, valid, candidate = window.patches(index.coarse_shape, grid, f)
-    error = placement_error(index.coarse, values, valid, candidate, config.min_coverage, min_iou=config.min_iou)
-    best = np.argmin(error, axis=1)
-    best_error = error[np.arange(len(error)), best]
+    k = len(index.coarse)
+    best = np.zeros(k, np.int64)
+    best_error = np.full(k, np.inf)
+    per_block = templates_per_block(len(grid), config.block_templates)
+    for first in range(0, k, per_block):
+        block = slice(first, min(first + per_block, k))
+        error = placement_error(index.coarse.subset(block), values, valid, candidate, config.min_coverage,
+                                min_iou=config.min_iou)
+        best[block] = np.argmin(error, axis=1)
+        best_error[block] = error[np.arange(len(error)), best[block]]
     order = np.argsort(best_error)
     order = order[np.isfinite(best_error[order])]
     if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
@@ -438,6 +559,13 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
         order = order[np.sort(first)]
     ranked = order[:config.refine_count].astype(int)
     return ranked, grid[best[ranked]] * f
+
+
+def templates_per_block(placements: int, requested: int | None = None) -> int:
+    """Templates the coarse search scores at once: `requested`, or as many as fit in `search_block_bytes`."""
+    if requested is not None:
+        return max(1, int(requested))
+    return max(1, search_block_bytes() // (BYTES_PER_SCORE * max(placements, 1)))
 
 
 def fine_search(db: TemplateDatabase, window: SearchWindow, ranked: np.ndarray, corners: np.ndarray, reach: int,
@@ -568,7 +696,7 @@ def truncated_depth_error(stack: TemplateStack, patches: np.ndarray, valid: np.n
     (K, S) ndarray, mm
     """
     inner = stack.weights[0] > 0
-    order = stack.order
+    order = inner_order(inner) if stack.order is None else stack.order
     longest = max(int(inner.sum(axis=1).max()), 1)
     order = order[:, :longest]                                               # inner pixels first
     used = np.take_along_axis(inner, order, axis=1)                          # (K, L): padding is False
