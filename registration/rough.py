@@ -58,6 +58,8 @@ SEARCH_BLOCK_BYTES_MIN = 16 * 2**20
 BYTES_PER_SCORE = 160
 # The search's index and one block may take at most this share of the machine's memory.
 SEARCH_MEMORY_SHARE = 0.5
+# np.nanmedian takes the mean of the two middle values below this axis length (numpy's _nanmedian_small).
+NANMEDIAN_SHORT_AXIS = 600
 # Dense templates expanded at once while the index is built.
 INDEX_CHUNK_BYTES = 32 * 2**20
 # BLAS sums a small matrix product in another order than a large one: every product of the coarse
@@ -257,8 +259,8 @@ def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, ext
     pixel_sets = np.concatenate([x.astype(np.float32) for x in sets], axis=-2)
     scan_sets = np.concatenate([s, s * s], axis=-2)
     if patches.ndim == 2:  # shared placements: two large matrix products
-        counts = exact_product(stack.weights.reshape(3 * k, -1), pixel_sets).reshape(3, k, -1)
-        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
+        counts = np.stack([exact_product(group, pixel_sets) for group in stack.weights.reshape(3, k, -1)])
+        sums = np.stack([exact_product(group, scan_sets) for group in stack.values.reshape(2, k, -1)])
     else:                  # each template's own placements
         counts = np.einsum("gkp,ksp->gks", stack.weights, pixel_sets)
         sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
@@ -302,11 +304,31 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) 
     blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(shape)
     blocks = np.moveaxis(blocks, -3, -2).reshape(*lead, hh // factor, ww // factor, factor * factor)
     count = np.isfinite(blocks).sum(axis=-1)
-    with warnings.catch_warnings():  # all-NaN blocks: invalid anyway
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(blocks, axis=-1)
+    median = nan_median(blocks)
     valid = count >= share * factor * factor
     return np.where(valid, median, 0.0), valid
+
+
+def nan_median(values: np.ndarray) -> np.ndarray:
+    """``np.nanmedian`` over the last axis, the same numbers without its cost on many short slices.
+
+    For a short axis numpy takes the mean of the two middle values (one value twice for
+    an odd count) in the array's dtype, as here; but it warns once per all-NaN slice,
+    which took most of the time of pooling a large database's templates. NaN where a
+    slice has no value.
+    """
+    if values.shape[-1] >= NANMEDIAN_SHORT_AXIS:
+        with warnings.catch_warnings():  # all-NaN slices: NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(values, axis=-1)
+    ordered = np.sort(values, axis=-1)                      # NaN last
+    count = (~np.isnan(values)).sum(axis=-1, keepdims=True)
+    high = count // 2
+    low = np.where(count % 2 == 1, high, high - 1)
+    last = values.shape[-1] - 1
+    pair = np.take_along_axis(ordered, np.clip(np.concatenate([low, high], axis=-1), 0, last), axis=-1)
+    median = (pair[..., 0] + pair[..., 1]) / 2
+    return np.where(count[..., 0] > 0, median, np.nan).astype(median.dtype, copy=False)
 
 
 @dataclass(frozen=True)

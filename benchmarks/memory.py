@@ -1,0 +1,234 @@
+"""Memory and time of `build-db` and `locate` at their default settings, for every part, as a user runs them.
+
+    .venv/bin/python benchmarks/memory.py [--scans 5] [--parts bolt,bracket]
+
+For each part (the bundled bolt, an angle bracket made here from two boxes, and the
+parts of `scanner.zoo` where it exists), in child processes of the ``binpick`` command:
+
+1. ``binpick build-db PART.stl -o PART.npz`` with no other option: the step it chose,
+   templates, the file's size, the wall time and the peak resident memory of the build;
+2. ``binpick simulate --model PART.stl`` of a few piles (not measured);
+3. ``binpick locate`` over them: peak resident memory and the median time per scan
+   (``timing_ms.total`` of the results), and `registration.evaluate`: first picks right.
+
+Peak resident memory is the child's own ``ru_maxrss`` (``os.wait4``). Targets at
+defaults: database <= 200 MB, ``locate`` <= 2 GB resident, build <= 30 s for every
+part; the bolt's database no larger than the dense format's 7.0 MiB (format 1, measured
+by benchmarks/build_speed.py on 2026-12-14). Writes benchmarks/results/memory.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.report import ROOT, machine_line, write_report  # noqa: E402
+
+FILE_TARGET_BYTES = 200 * 10**6
+LOCATE_TARGET_BYTES = 2 * 10**9
+BUILD_TARGET_S = 30.0
+BOLT_DENSE_FILE_BYTES = 7.0 * 2**20   # the bolt's 5-degree database in store format 1
+BRACKET_LEGS_MM = ((30.0, 16.0, 2.0), (2.0, 16.0, 20.0))
+
+
+@dataclass
+class PartRun:
+    """What one part's build and locate cost."""
+
+    name: str
+    step: str = ""
+    templates: int = 0
+    file_bytes: int = 0
+    build_s: float = float("nan")
+    build_cpu_s: float = float("nan")
+    build_rss: int = 0
+    locate_rss: int = 0
+    median_ms: float = float("nan")
+    scans: int = 0
+    right: str = "n/a"
+    notes: list[str] = field(default_factory=list)
+
+
+def bracket_mesh():
+    """The issue's worst case: an L of two plates, 30 x 16 x 2 and 20 x 16 x 2 mm, no symmetry."""
+    import trimesh
+
+    base = trimesh.creation.box(BRACKET_LEGS_MM[0])
+    base.apply_translation((0.0, 0.0, 1.0))
+    leg = trimesh.creation.box(BRACKET_LEGS_MM[1])
+    leg.apply_translation((-14.0, 0.0, 10.0))
+    mesh = base.union(leg)
+    mesh.apply_translation(-mesh.center_mass)
+    return mesh
+
+
+def parts(folder: Path, wanted: list[str] | None) -> dict[str, Path | None]:
+    """STL of every part to run (None: the bundled bolt, built without a model)."""
+    found: dict[str, Path | None] = {"bolt": None}
+    path = folder / "bracket.stl"
+    bracket_mesh().export(path)
+    found["bracket"] = path
+    try:
+        from scanner import zoo
+    except ImportError:
+        zoo = None
+    if zoo is not None:
+        for name, part in zoo_parts(zoo):
+            path = folder / f"{name}.stl"
+            part.mesh.export(path)
+            found[name] = path
+    return {name: path for name, path in found.items() if wanted is None or name in wanted}
+
+
+def zoo_parts(zoo) -> list[tuple[str, object]]:
+    """(name, Part) of every part of the zoo, whatever form its catalogue takes."""
+    for attribute in ("zoo_parts", "all_parts", "parts"):
+        catalogue = getattr(zoo, attribute, None)
+        if callable(catalogue):
+            catalogue = catalogue()
+        if catalogue:
+            items = catalogue.items() if isinstance(catalogue, dict) else ((p.name, p) for p in catalogue)
+            return [(str(name), part) for name, part in items]
+    names = getattr(zoo, "ZOO", None) or getattr(zoo, "NAMES", None) or ()
+    make = getattr(zoo, "zoo_part", None) or getattr(zoo, "make_part", None)
+    return [(str(name), make(name)) for name in names] if make else []
+
+
+def run_measured(arguments: list[str], log: Path) -> tuple[int, float, int, float]:
+    """Run ``binpick ARGUMENTS`` in a child process: exit status, wall seconds, peak resident bytes, CPU seconds."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with log.open("w") as out:
+        started = time.perf_counter()
+        child = subprocess.Popen([sys.executable, "-m", "registration.cli", *arguments], stdout=out,
+                                 stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        _, status, usage = os.wait4(child.pid, 0)
+        seconds = time.perf_counter() - started
+    child.returncode = os.waitstatus_to_exitcode(status)
+    # ru_maxrss is in KiB on Linux
+    return child.returncode, seconds, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
+
+
+def run_part(name: str, model: Path | None, folder: Path, scans: int) -> PartRun:
+    run = PartRun(name)
+    db = folder / f"{name}.npz"
+    model_args = [] if model is None else [str(model)]
+    status, run.build_s, run.build_rss, run.build_cpu_s = run_measured(["build-db", *model_args, "-o", str(db)],
+                                                      folder / f"{name}.build.log")
+    text = (folder / f"{name}.build.log").read_text()
+    for line in text.splitlines():
+        if line.startswith("build-db: ") and ": auto" in line:
+            run.step = line.split(": ", 2)[-1]
+    if status != 0:
+        run.notes.append(f"build-db failed: {text.strip().splitlines()[-1] if text.strip() else status}")
+        return run
+    from database.store import TemplateDatabase
+
+    database = TemplateDatabase.load(db)
+    run.templates, run.file_bytes = len(database), db.stat().st_size
+    scenes = folder / f"{name}-scans"
+    simulate = ["simulate", "-o", str(scenes), "--count", str(scans), "--seed", "7", *(
+        ["--model", str(model)] if model is not None else [])]
+    status, *_ = run_measured(simulate, folder / f"{name}.simulate.log")
+    if status != 0:
+        run.notes.append("simulate failed: " + (folder / f"{name}.simulate.log").read_text().strip()[-200:])
+        return run
+    results = folder / f"{name}.jsonl"
+    status, _, run.locate_rss, _ = run_measured(["locate", str(scenes), "--db", str(db), "-o", str(results)],
+                                             folder / f"{name}.locate.log")
+    records = [json.loads(line) for line in results.read_text().splitlines()] if results.exists() else []
+    totals = [r["timing_ms"]["total"] for r in records if r.get("timing_ms")]
+    run.scans = len(records)
+    run.median_ms = statistics.median(totals) if totals else float("nan")
+    if status not in (0, 1):
+        run.notes.append(f"locate exited {status}: " + (folder / f"{name}.locate.log").read_text().strip()[-200:])
+        return run
+    run.right = first_picks_right(results, scenes, model)
+    return run
+
+
+def first_picks_right(results: Path, scenes: Path, model: Path | None) -> str:
+    """``right/scans, wrong-and-confident`` of the first picks (`registration.evaluate`, its loosest threshold)."""
+    import trimesh
+
+    from registration.evaluate import evaluate
+
+    points = None if model is None else np.asarray(trimesh.load(model, force="mesh").vertices)
+    summary = evaluate(results, scenes, model_points=points).summary()
+    loose, rate = next(iter(summary["success_rate"].items()))
+    scans = summary["scans"]
+    return (f"{round(rate * scans)}/{scans} right ({loose}), "
+            f"{round(summary['false_pick_rate'] * scans)} confidently wrong")
+
+
+def table(runs: list[PartRun]) -> str:
+    rows = ["| part | step (auto) | templates | file | build wall (CPU) | build peak RSS | locate peak RSS | "
+            "locate median per scan | first picks |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        rows.append(f"| {r.name} | {r.step or '–'} | {r.templates} | {r.file_bytes / 1e6:.1f} MB | "
+                    f"{r.build_s:.1f} s ({r.build_cpu_s:.1f} s) | "
+                    f"{r.build_rss / 1e9:.2f} GB | {r.locate_rss / 1e9:.2f} GB | {r.median_ms:.0f} ms "
+                    f"({r.scans} scans) | {r.right} |")
+    return "\n".join(rows)
+
+
+def verdicts(runs: list[PartRun]) -> list[str]:
+    lines = []
+    for r in runs:
+        met = {
+            "database <= 200 MB": 0 < r.file_bytes <= FILE_TARGET_BYTES,
+            "locate <= 2 GB": 0 < r.locate_rss <= LOCATE_TARGET_BYTES,
+            "build <= 30 s": r.build_s <= BUILD_TARGET_S,
+        }
+        if r.name == "bolt":
+            met["no larger than the dense 7.0 MiB"] = 0 < r.file_bytes <= BOLT_DENSE_FILE_BYTES
+        text = ", ".join(f"{target}: {'met' if ok else 'NOT met'}" for target, ok in met.items())
+        notes = f" ({'; '.join(r.notes)})" if r.notes else ""
+        lines.append(f"- {r.name}: {text}{notes}")
+    return lines
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scans", type=int, default=5, help="Simulated piles per part.")
+    parser.add_argument("--parts", default=None, help="Comma-separated part names (default: all).")
+    parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "memory.md"))
+    args = parser.parse_args(argv)
+    runs = []
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        for name, model in parts(folder, args.parts.split(",") if args.parts else None).items():
+            print(f"{name} ...", flush=True)
+            runs.append(run_part(name, model, folder, args.scans))
+            print(table(runs[-1:]).splitlines()[-1], flush=True)
+    sections = [
+        "Each part at default settings, as a user runs it: `binpick build-db PART.stl -o PART.npz`, "
+        f"`binpick locate` over {args.scans} simulated piles of 15 parts (`binpick simulate --model PART.stl`), "
+        "`registration.evaluate` (first picks right at its loosest threshold, and confidently wrong). Peak resident memory is each child process's own `ru_maxrss` (os.wait4); build "
+        "time is the command's wall time (imports included) and its CPU time (user + system, both cores); locate's time is the median of the results' "
+        "`timing_ms.total` per scan. The machine is shared: times are noisy.",
+        machine_line(),
+        table(runs),
+        "Targets (database <= 200 MB, locate <= 2 GB resident, build <= 30 s; the bolt's database no larger "
+        "than the dense format's 7.0 MiB):",
+        "\n".join(verdicts(runs)),
+    ]
+    command = " ".join([Path(sys.executable).name, *sys.argv])
+    path = write_report(args.out, "Memory and time at default settings", sections, command)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
