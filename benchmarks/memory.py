@@ -120,15 +120,15 @@ def run_measured(arguments: list[str], log: Path) -> tuple[int, float, int, floa
     return child.returncode, seconds, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
 
 
-def run_part(name: str, model: Path | None, folder: Path, scans: int) -> PartRun:
-    run = PartRun(name)
-    db = folder / f"{name}.npz"
+def run_part(name: str, model: Path | None, folder: Path, scans: int, options: tuple[str, ...] = ()) -> PartRun:
+    run = PartRun(name if not options else f"{name} `{' '.join(options)}`")
+    db = folder / f"{name}{'-'.join(options)}.npz"
     model_args = [] if model is None else [str(model)]
-    status, run.build_s, run.build_rss, run.build_cpu_s = run_measured(["build-db", *model_args, "-o", str(db)],
-                                                      folder / f"{name}.build.log")
+    status, run.build_s, run.build_rss, run.build_cpu_s = run_measured(
+        ["build-db", *model_args, "-o", str(db), *options], folder / f"{name}.build.log")
     text = (folder / f"{name}.build.log").read_text()
     for line in text.splitlines():
-        if line.startswith("build-db: ") and ": auto" in line:
+        if line.startswith("build-db: ") and (": auto" in line or "as given" in line):
             run.step = line.split(": ", 2)[-1]
     if status != 0:
         run.notes.append(f"build-db failed: {text.strip().splitlines()[-1] if text.strip() else status}")
@@ -186,6 +186,10 @@ def table(runs: list[PartRun]) -> str:
 def verdicts(runs: list[PartRun]) -> list[str]:
     lines = []
     for r in runs:
+        if "--force" in r.name:
+            lines.append(f"- {r.name}: not a default build (the issue's); shown for locate's memory"
+                         + (f" ({'; '.join(r.notes)})" if r.notes else ""))
+            continue
         met = {
             "database <= 200 MB": 0 < r.file_bytes <= FILE_TARGET_BYTES,
             "locate <= 2 GB": 0 < r.locate_rss <= LOCATE_TARGET_BYTES,
@@ -203,6 +207,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scans", type=int, default=5, help="Simulated piles per part.")
     parser.add_argument("--parts", default=None, help="Comma-separated part names (default: all).")
+    parser.add_argument("--issue-case", action="store_true",
+                        help="Also the issue's build: the bracket at --step 5 --force (137 160 templates).")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "memory.md"))
     args = parser.parse_args(argv)
     runs = []
@@ -211,6 +217,10 @@ def main(argv=None) -> int:
         for name, model in parts(folder, args.parts.split(",") if args.parts else None).items():
             print(f"{name} ...", flush=True)
             runs.append(run_part(name, model, folder, args.scans))
+            print(table(runs[-1:]).splitlines()[-1], flush=True)
+        if args.issue_case:
+            print("bracket --step 5 --force ...", flush=True)
+            runs.append(run_part("bracket", folder / "bracket.stl", folder, args.scans, ("--step", "5", "--force")))
             print(table(runs[-1:]).splitlines()[-1], flush=True)
     sections = [
         "Each part at default settings, as a user runs it: `binpick build-db PART.stl -o PART.npz`, "

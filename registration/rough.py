@@ -54,8 +54,9 @@ MIN_VARIANCE = 1e-9
 # memory (and SEARCH_BLOCK_BYTES_MAX), at least SEARCH_BLOCK_BYTES_MIN.
 SEARCH_BLOCK_SHARE = 1 / 64
 SEARCH_BLOCK_BYTES_MIN = 16 * 2**20
-# Working bytes per score (template x placement) in `placement_error`, measured with tracemalloc.
-BYTES_PER_SCORE = 160
+# Working bytes per score (template x placement) in `placement_error`: 64-74 measured with tracemalloc
+# (blocks of 500 and 2000 templates at 81 and 169 placements), with a margin.
+BYTES_PER_SCORE = 96
 # The search's index and one block may take at most this share of the machine's memory.
 SEARCH_MEMORY_SHARE = 0.5
 # np.nanmedian takes the mean of the two middle values below this axis length (numpy's _nanmedian_small).
