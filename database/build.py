@@ -45,6 +45,10 @@ class DatabaseConfig:
         The scanner's camera: render what it sees (its shadows) rather than the full top view.
     margin_px : int
         Empty pixels around the part's circumscribed disc in every template.
+    nearly_axial_mean_px, nearly_axial_high_px : float
+        A part whose surface lies on average within the first, and 90 % of it within
+        the second, pixels of its surface of revolution is sampled as round (when its
+        symmetry is detected). The bundled bolt: 0.13 and 0.57 px at 0.5 mm; a hex nut: 2 and 4 px.
     """
 
     step_deg: float = 5.0
@@ -53,6 +57,8 @@ class DatabaseConfig:
     symmetry_tolerance_mm: float = 0.05
     occlusion: Camera | None = None
     margin_px: int = 2
+    nearly_axial_mean_px: float = 0.25
+    nearly_axial_high_px: float = 1.0
 
 
 def build_database(mesh, calibration: Calibration | None = None, config: DatabaseConfig | None = None,
@@ -77,7 +83,8 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     calibration = calibration or Calibration()
     config = config or DatabaseConfig()
     mesh_symmetry = detect_symmetry(mesh, config.symmetry_tolerance_mm)
-    symmetry = config.symmetry or mesh_symmetry
+    symmetry, symmetry_reason = choose_symmetry(mesh, mesh_symmetry, calibration, config)
+    log.info("symmetry %s: %s", symmetry.describe(), symmetry_reason)
     sampling = choose_sampling(config.sampling, symmetry)
     rotations = sample_orientations(sampling, config.step_deg, symmetry)
     grid = TemplateGrid.for_part(float(np.linalg.norm(mesh.vertices, axis=1).max()), calibration, config.margin_px)
@@ -90,6 +97,7 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
         "mesh_sha256": mesh_sha256(mesh),
         "sampling": {"kind": sampling, "step_deg": config.step_deg},
         "symmetry": symmetry.to_dict(),
+        "symmetry_reason": symmetry_reason,
         # The mesh's exact symmetry, which may be less than the one sampled (the bolt's hex head).
         "mesh_symmetry": mesh_symmetry.to_dict(),
         "occlusion": None if config.occlusion is None else {
@@ -102,6 +110,52 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
     return TemplateDatabase(rotations, templates.depth, templates.mask, origin_px, templates.origin_z,
                             np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64),
                             calibration, header)
+
+
+def choose_symmetry(mesh, mesh_symmetry: Symmetry, calibration: Calibration,
+                    config: DatabaseConfig) -> tuple[Symmetry, str]:
+    """The symmetry the sampling may assume, and why.
+
+    The one given in `config`, if any; otherwise the mesh's own, except that a part within
+    about a pixel of its surface of revolution (a hex bolt from any CAD source: only its
+    head is not round) is sampled as round, as the thesis did, and the turn the sampling
+    skips is searched against the real mesh later.
+    """
+    if config.symmetry is not None:
+        return config.symmetry, "given"
+    if mesh_symmetry.continuous:
+        return mesh_symmetry, f"the mesh is {mesh_symmetry.describe()} (within {config.symmetry_tolerance_mm:g} mm)"
+    pitch = min(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    for axis in candidate_axes(mesh, mesh_symmetry):
+        mean, high = revolution_deviation(mesh, axis)
+        if mean <= config.nearly_axial_mean_px * pitch and high <= config.nearly_axial_high_px * pitch:
+            symmetry = Symmetry(axis, 0, mesh_symmetry.flip_axis if mesh_symmetry.order > 1 else None)
+            return symmetry, (f"nearly axial: the mesh lies {mean:.3f} mm from its surface of revolution on average "
+                              f"(90 % within {high:.3f} mm) at a {pitch:g} mm pixel; its exact symmetry is "
+                              f"{mesh_symmetry.describe()}")
+    return mesh_symmetry, (f"the mesh is {mesh_symmetry.describe()} (within {config.symmetry_tolerance_mm:g} mm) "
+                           "and not round to within a pixel")
+
+
+def candidate_axes(mesh, mesh_symmetry: Symmetry) -> list[np.ndarray]:
+    """Axes a part may be nearly round about: its symmetry axis if it has one, else its principal axes of inertia."""
+    if mesh_symmetry.order > 1:
+        return [np.asarray(mesh_symmetry.axis, float)]
+    return [np.asarray(a, float) / np.linalg.norm(a) for a in mesh.principal_inertia_vectors]
+
+
+def revolution_deviation(mesh, axis: np.ndarray, samples: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """Mean and 90th-percentile distance (mm) of points on the mesh from its surface of revolution about `axis`."""
+    import open3d as o3d
+    import trimesh
+
+    solid = surface_of_revolution(mesh, axis)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(solid.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(solid.faces, np.uint32)))
+    points = trimesh.sample.sample_surface(mesh, samples, seed=seed)[0]
+    distance = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    return float(distance.mean()), float(np.percentile(distance, 90))
 
 
 def template_surface(mesh, symmetry: Symmetry, mesh_symmetry: Symmetry):
@@ -131,5 +185,6 @@ def choose_sampling(sampling: str, symmetry: Symmetry) -> str:
 def sample_orientations(sampling: str, step_deg: float, symmetry: Symmetry) -> np.ndarray:
     """The rotations of the chosen sampling at `step_deg`."""
     if sampling == "grid":
-        return grid_rotations(step_deg)
+        # the grid's x turns carry the axis round a full circle: half of it, for a part that looks the same flipped
+        return grid_rotations(step_deg, x_range_deg=180.0 if symmetry.dihedral else 360.0)
     return so3_rotations(step_deg, symmetry)

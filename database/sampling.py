@@ -30,6 +30,11 @@ from scanner.parts import Symmetry
 # Angles tried for continuous symmetry: arbitrary, so that no n-fold symmetry passes them all.
 CONTINUOUS_PROBE_DEG = (23.0, 71.0, 137.0)
 MAX_FOLD = 12
+# Flip axes are tried through vertices farther than this from the symmetry axis, at angles rounded to
+# this many decimals (degrees), this many at most.
+FLIP_MIN_RADIUS_MM = 1e-3
+FLIP_ANGLE_DECIMALS = 3
+MAX_FLIP_CANDIDATES = 720
 # Area of the sphere per lattice point, in units of spacing^2: a hexagonal lattice.
 HEX_CELL = math.sqrt(3.0) / 2.0
 
@@ -89,6 +94,8 @@ def so3_rotations(step_deg: float, symmetry: Symmetry | None = None) -> np.ndarr
     axis = np.asarray(symmetry.axis, dtype=float)
     axis = axis / np.linalg.norm(axis)
     directions = sphere_directions(step_deg)
+    if symmetry.dihedral:  # a flip carries the axis onto its opposite: one hemisphere of directions is enough
+        directions = directions[directions[:, 2] >= 0]
     if symmetry.continuous:
         turns = np.zeros(1)
     else:
@@ -105,12 +112,9 @@ def symmetry_equivalents(rotation: np.ndarray, symmetry: Symmetry, samples: int 
     Returns
     -------
     (n, 3, 3) ndarray
-        ``rotation @ Rot(axis, k * 360/n)`` for k = 0..n-1.
+        ``rotation @ S`` for every rotation S of the group (`Symmetry.rotations`).
     """
-    order = samples if symmetry.continuous else max(symmetry.order, 1)
-    axis = np.asarray(symmetry.axis, dtype=float) / np.linalg.norm(symmetry.axis)
-    turns = Rotation.from_rotvec(np.outer(np.arange(order) * 2 * math.pi / order, axis)).as_matrix()
-    return rotation @ turns
+    return rotation @ symmetry.rotations(samples)
 
 
 def detect_symmetry(mesh, tolerance_mm: float = 0.05, samples: int = 4000, seed: int = 0) -> Symmetry:
@@ -141,12 +145,51 @@ def detect_symmetry(mesh, tolerance_mm: float = 0.05, samples: int = 4000, seed:
     for axis in np.asarray(mesh.principal_inertia_vectors, dtype=float):
         axis = axis / np.linalg.norm(axis)
         if all(symmetric(axis, deg) for deg in CONTINUOUS_PROBE_DEG):
-            return Symmetry(_canonical(axis), 0)
+            best = Symmetry(_canonical(axis), 0)
+            break
         for order in range(MAX_FOLD, 1, -1):
             if order > best.order and symmetric(axis, 360.0 / order):
                 best = Symmetry(_canonical(axis), order)
                 break
+    if best.order == 1:
+        return best
+    for flip in flip_candidates(mesh, best):
+        if symmetric(flip, 180.0):
+            return Symmetry(best.axis, best.order, _canonical(flip))
     return best
+
+
+def flip_candidates(mesh, symmetry: Symmetry) -> np.ndarray:
+    """Axes perpendicular to the symmetry axis that a flip of the part may turn about.
+
+    A half turn that maps a part onto itself carries its vertices onto vertices, so
+    its axis runs through a vertex's projection on the plane perpendicular to the
+    symmetry axis or half-way between two (a hex nut's corners and the middles of its
+    flats). For a part round about its axis any perpendicular axis is one. Candidates
+    are taken once per turn of the part's own symmetry.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        Unit vectors, perpendicular to `symmetry.axis`.
+    """
+    axis = np.asarray(symmetry.axis, float) / np.linalg.norm(symmetry.axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    if symmetry.continuous:
+        return u[None]
+    flat = np.asarray(mesh.vertices, float)
+    x, y = flat @ u, flat @ v
+    far = np.hypot(x, y) > FLIP_MIN_RADIUS_MM
+    period = 360.0 / max(symmetry.order, 1) / 2  # a flip axis and the one turned by half a period are both tried
+    angles = np.degrees(np.arctan2(y[far], x[far])) % period
+    angles = np.unique(np.round(np.concatenate([angles, (angles + period / 2) % period]), FLIP_ANGLE_DECIMALS))
+    if len(angles) > MAX_FLIP_CANDIDATES:
+        angles = angles[np.linspace(0, len(angles) - 1, MAX_FLIP_CANDIDATES).astype(int)]
+    radians = np.radians(angles)
+    return np.outer(np.cos(radians), u) + np.outer(np.sin(radians), v)
 
 
 def _canonical(axis: np.ndarray) -> np.ndarray:

@@ -160,7 +160,9 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
 @click.option("--sampling", type=click.Choice(["auto", "grid", "so3"]), default="auto", show_default=True,
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
 @click.option("--symmetry", default="auto", show_default=True,
-              help="auto (detect from the mesh), none, axial (continuous), or n for n-fold.")
+              help="auto (detect from the mesh; a part round to within a pixel is taken as round), none, "
+                   "axial (continuous), or n for n-fold; +flip if it also looks the same upside down "
+                   "(a half turn about the model's x axis): axial+flip, 6+flip.")
 @click.option("--axis", default="0,0,1", show_default=True, help="Symmetry axis in the model frame, for --symmetry.")
 @click.option("--scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Factor from the model's units to mm (1000 for metres).")
@@ -192,7 +194,8 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
     db.save(out)
     kind = db.header["sampling"]["kind"]
     click.echo(f"wrote {out}: {len(db)} templates of {name} ({kind}, {step_deg:g} deg), "
-               f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.header['symmetry']}")
+               f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.symmetry.describe()} "
+               f"({db.header.get('symmetry_reason', 'given')})")
 
 
 @main.command("show-db")
@@ -238,13 +241,25 @@ def _parse_symmetry(text: str, axis_text: str, declared):
     text = text.strip().lower()
     if text == "auto":
         return declared  # None: detect from the mesh
-    if text == "none":
+    rotation, flipped = (text[:-len("+flip")], True) if text.endswith("+flip") else (text, False)
+    flip = _flip_axis(axis) if flipped else None
+    if rotation == "none" and not flipped:
         return Symmetry(axis, 1)
-    if text == "axial":
-        return Symmetry(axis, 0)
-    if text.isdigit() and int(text) >= 1:
-        return Symmetry(axis, int(text))
-    raise UserError(f"--symmetry must be auto, none, axial or a fold number n >= 1, got {text!r}")
+    if rotation == "axial":
+        return Symmetry(axis, 0, flip)
+    if rotation.isdigit() and int(rotation) >= 1:
+        return Symmetry(axis, int(rotation), flip)
+    raise UserError("--symmetry must be auto, none, axial or a fold number n >= 1, each but none perhaps with "
+                    f"+flip (axial+flip, 6+flip), got {text!r}")
+
+
+def _flip_axis(axis):
+    """The flip of a --symmetry ...+flip: the half turn about the model's x axis, or y where x is the axis."""
+    import numpy as np
+
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    flip = helper - (helper @ axis) * axis
+    return flip / np.linalg.norm(flip)
 
 
 # --------------------------------------------------------------------------- registration

@@ -36,13 +36,9 @@ def _angle_deg(rotation: np.ndarray) -> float:
 
 def symmetry_rotations(symmetry: Symmetry | None) -> np.ndarray:
     """The rotations S of the symmetry group (sampled every degree if continuous), (n, 3, 3)."""
-    if symmetry is None or symmetry.order == 1:
+    if symmetry is None:
         return np.eye(3)[None]
-    from scipy.spatial.transform import Rotation
-
-    n = CONTINUOUS_SAMPLES if symmetry.continuous else symmetry.order
-    axis = np.asarray(symmetry.axis, float) / np.linalg.norm(symmetry.axis)
-    return Rotation.from_rotvec(np.outer(np.arange(n) * 2 * math.pi / n, axis)).as_matrix()
+    return symmetry.rotations(CONTINUOUS_SAMPLES)
 
 
 def rotation_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry | None = None) -> float:
@@ -63,7 +59,10 @@ def axis_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry |
     a, b = np.asarray(estimate)[:3, :3] @ axis, np.asarray(truth)[:3, :3] @ axis
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)  # stored poses are rounded
     # atan2 of sine and cosine keeps its precision near 0 and 180 degrees, where acos loses it
-    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
+    angle = math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
+    if symmetry is not None and symmetry.dihedral:  # upside down is the same part
+        angle = min(angle, 180.0 - angle)
+    return angle
 
 
 def translation_error_mm(estimate: np.ndarray, truth: np.ndarray) -> float:

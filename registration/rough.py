@@ -328,7 +328,10 @@ def view_ids(database: TemplateDatabase) -> np.ndarray:
     if not symmetry.continuous:
         return np.arange(len(database))
     axis = np.asarray(symmetry.axis, float) / np.linalg.norm(symmetry.axis)
-    pointing = np.round(database.rotations @ axis / VIEW_TOLERANCE).astype(np.int64)
+    directions = database.rotations @ axis
+    if symmetry.dihedral:  # seen along +d or -d, a part that looks the same flipped shows one view
+        directions = directions * np.where(_first_nonzero(directions) < 0, -1.0, 1.0)[:, None]
+    pointing = np.round(directions / VIEW_TOLERANCE).astype(np.int64)
     _, ids = np.unique(pointing, axis=0, return_inverse=True)
     return ids.reshape(-1)
 
@@ -624,6 +627,13 @@ def template_pose(db: TemplateDatabase, k: int, peak_px: tuple[float, float], ba
     pose[:3, 3] = (peak_px[1] * calibration.x_pitch_mm, peak_px[0] * calibration.y_pitch_mm,
                    base_mm + db.origin_z[k])
     return pose
+
+
+def _first_nonzero(vectors: np.ndarray) -> np.ndarray:
+    """Each row's first component that is not zero (to the view tolerance); 0 for a zero row."""
+    significant = np.abs(vectors) > VIEW_TOLERANCE
+    first = np.argmax(significant, axis=1)
+    return np.where(significant.any(axis=1), vectors[np.arange(len(vectors)), first], 0.0)
 
 
 def _cut_window(heights, valid, top, left, rows, cols):

@@ -31,11 +31,18 @@ ISO_4017 = {
 }
 HEAD_CHAMFER_DEG = 30.0  # the head's top corners are turned off at 30 degrees down to the inscribed circle
 CIRCLE_SEGMENTS = 48
+# A flip axis may lean this far (cosine) from perpendicular to the symmetry axis.
+FLIP_PERPENDICULAR_TOL = 1e-6
 
 
 @dataclass
 class Symmetry:
-    """Rotational symmetry of a part about an axis through its origin.
+    """Rotational symmetry of a part about an axis through its origin, and perhaps a flip.
+
+    The group is the turns about `axis` by multiples of 360/`order` degrees (every
+    turn if continuous) and, for a dihedral part (a nut, a washer, a dowel pin), each of
+    them followed by the half turn about `flip_axis`, which is perpendicular to `axis`
+    and carries it onto its opposite: the part looks the same upside down.
 
     Attributes
     ----------
@@ -43,21 +50,69 @@ class Symmetry:
         Unit axis in the model frame.
     order : int
         0 for continuous symmetry, n >= 2 for n-fold, 1 for none.
+    flip_axis : (3,) ndarray or None
+        Unit axis perpendicular to `axis` of a half turn that maps the part onto itself.
     """
 
     axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     order: int = 1
+    flip_axis: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.flip_axis is not None:
+            flip = np.asarray(self.flip_axis, dtype=float)
+            axis = np.asarray(self.axis, dtype=float)
+            if abs(float(flip @ axis)) > FLIP_PERPENDICULAR_TOL * np.linalg.norm(flip) * np.linalg.norm(axis):
+                raise ValueError(f"a flip axis must be perpendicular to the symmetry axis: {flip} is not, to {axis}")
+            self.flip_axis = flip / np.linalg.norm(flip)
 
     @property
     def continuous(self) -> bool:
         return self.order == 0
 
+    @property
+    def dihedral(self) -> bool:
+        """Whether the part also looks the same turned upside down (a flip)."""
+        return self.flip_axis is not None
+
+    @property
+    def size(self) -> float:
+        """Number of elements of the group (inf if continuous)."""
+        return math.inf if self.continuous else max(self.order, 1) * (2 if self.dihedral else 1)
+
+    def rotations(self, samples: int = 360) -> np.ndarray:
+        """The rotations S of the group, (n, 3, 3); a continuous symmetry's turns every 360/`samples` degrees.
+
+        A pose P and P @ S (with S's rotation) show the part the same way.
+        """
+        from scipy.spatial.transform import Rotation
+
+        axis = np.asarray(self.axis, float) / np.linalg.norm(self.axis)
+        n = samples if self.continuous else max(self.order, 1)
+        turns = Rotation.from_rotvec(np.outer(np.arange(n) * 2 * math.pi / n, axis)).as_matrix()
+        if not self.dihedral:
+            return turns
+        flip = Rotation.from_rotvec(math.pi * self.flip_axis).as_matrix()
+        return np.concatenate([turns, turns @ flip])
+
+    def describe(self) -> str:
+        """In words: "none", "6-fold", "axial", "6-fold with a flip", ..."""
+        name = "axial" if self.continuous else ("none" if self.order <= 1 else f"{self.order}-fold")
+        if self.dihedral:
+            return "a flip (2-fold)" if name == "none" else f"{name} with a flip"
+        return name
+
     def to_dict(self) -> dict:
-        return {"axis": [float(a) for a in self.axis], "order": int(self.order)}
+        data = {"axis": [float(a) for a in self.axis], "order": int(self.order)}
+        if self.dihedral:
+            data["flip_axis"] = [float(a) for a in self.flip_axis]
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> "Symmetry":
-        return cls(np.asarray(data["axis"], dtype=float), int(data["order"]))
+        flip = data.get("flip_axis")
+        return cls(np.asarray(data["axis"], dtype=float), int(data["order"]),
+                   None if flip is None else np.asarray(flip, dtype=float))
 
 
 @dataclass

@@ -71,7 +71,7 @@ def test_round_trip_keeps_header_calibration_and_shape(small_db, saved):
     loaded = TemplateDatabase.load(saved)
     assert loaded.header == small_db.header
     assert set(loaded.header) == {"part", "mesh_sha256", "sampling", "symmetry", "mesh_symmetry", "occlusion",
-                                  "margin_px", "template_mesh"}
+                                  "margin_px", "template_mesh", "symmetry_reason"}
     assert loaded.header["template_mesh"] == "surface of revolution"   # round templates for a round sampling
     assert loaded.calibration == small_db.calibration == Calibration()
     assert len(loaded) == len(small_db) == 72
