@@ -27,6 +27,7 @@ from .metrics import rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
+from .rim import RimConfig, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
 from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
 
@@ -44,7 +45,7 @@ class LocateConfig:
 
     Attributes
     ----------
-    spikes, segment, rough, refine, verify
+    spikes, segment, rim, rough, refine, verify
         The stages' settings.
     max_candidates : int
         Parts examined per scan, from the top down.
@@ -68,6 +69,7 @@ class LocateConfig:
 
     spikes: SpikeConfig
     segment: SegmentConfig
+    rim: RimConfig
     rough: RoughConfig
     refine: RefineConfig
     verify: VerifyConfig
@@ -90,6 +92,7 @@ class LocateConfig:
             spikes=SpikeConfig(),
             segment=SegmentConfig.for_part(diameter, database.mask.reshape(len(database), -1).sum(axis=1),
                                            calibration),
+            rim=RimConfig.for_part(diameter, calibration),
             rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
                                 # the rough pose is off by up to half a grid step and a few pixels
@@ -217,8 +220,10 @@ class Locator:
             raise ScanError(f"{scan.source}: the scan has no valid pixels")
         calibration, spikes = scan.calibration, self.config.spikes
         heights = remove_spikes(scan.heights, calibration.z_scale_mm, spikes).heights
-        exclude = self.region_outside(scan) | oversized_tops(heights, calibration, self.config.segment,
-                                                             spikes.max_spike_px, calibration.z_scale_mm)
+        aside = oversized_tops(heights, calibration, self.config.segment, spikes.max_spike_px,
+                               calibration.z_scale_mm)
+        rim, _ = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
+        exclude = self.region_outside(scan) | aside | rim
         rest = np.where(exclude, np.nan, heights)
         if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:
             # a rim above the parts held the virtual plane up: look for the spikes below it too
