@@ -65,6 +65,9 @@ class LocateConfig:
         Scan pixels farther than this from the rough model's surface are not given to ICP.
     source_margin_px : int
         ...nor pixels farther than this outside its footprint.
+    floor_percentile : float
+        Without a bin, the floor is this percentile of the scan's heights: its lowest
+        surface, above the few spikes below it that spike removal leaves.
     """
 
     spikes: SpikeConfig
@@ -80,6 +83,7 @@ class LocateConfig:
     bin: Bin | None = None
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
+    floor_percentile: float = 0.5
 
     @classmethod
     def for_database(cls, database: TemplateDatabase, **overrides) -> "LocateConfig":
@@ -142,6 +146,8 @@ class ScanState:
     exclude : (H, W) bool ndarray
         Pixels no part is looked for in: outside the region of interest, oversized
         tops (rim, floor), and parts already dealt with.
+    floor_mm : float or None
+        What parts lie on: the bin's floor if a bin is given, else the scan's lowest surface.
     """
 
     heights: np.ndarray
@@ -149,10 +155,19 @@ class ScanState:
     source: str
     camera: Camera | None
     exclude: np.ndarray
+    floor_mm: float | None = None
 
     def set_aside(self, mask: np.ndarray, margin_px: int) -> None:
         """Leave `mask` (and `margin_px` around it) out of the search for further parts."""
         self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
+
+
+def unexplained_share(grouping: np.ndarray, verdict) -> float:
+    """Fraction of the segmented pixels `grouping` where the posed model does not agree with the scan."""
+    total = int(grouping.sum())
+    if total == 0 or verdict.agree is None:
+        return 0.0
+    return 1.0 - float((grouping & verdict.agree).sum()) / total
 
 
 class Locator:
@@ -197,7 +212,7 @@ class Locator:
                 with timer("ncc"):
                     hypotheses = self.rough(state, grouping)
                 with timer("icp"):
-                    found, found_accepted = self.refine_and_verify(state, candidate, hypotheses)
+                    found, found_accepted = self.refine_and_verify(state, candidate, hypotheses, grouping)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
                     estimate, accepted = found, found_accepted
             if estimate is not None:
@@ -230,7 +245,13 @@ class Locator:
             below = remove_spikes(rest, calibration.z_scale_mm, spikes)
             heights = np.where(below.spikes | below.blobs, np.nan, heights)
         camera = self.config.camera or estimate_camera(heights, calibration)
-        return ScanState(heights, calibration, scan.source, camera, exclude)
+        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights))
+
+    def floor(self, heights: np.ndarray) -> float:
+        """The bin's floor if given, else the scan's lowest surface (a low percentile of its heights)."""
+        if self.config.bin is not None:
+            return float(self.config.bin.floor_z_mm)
+        return float(np.nanpercentile(heights, self.config.floor_percentile))
 
     def region_outside(self, scan: Scan) -> np.ndarray:
         """Pixels outside the region of interest."""
@@ -247,9 +268,16 @@ class Locator:
         return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, self.config.rough,
                            distance=self.rotation_distance)
 
-    def refine_and_verify(self, state: ScanState, candidate: Candidate,
-                          hypotheses: list[Hypothesis]) -> tuple[PoseEstimate | None, bool]:
-        """Refine the hypotheses and keep the one the scan agrees with best."""
+    def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
+                          grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool]:
+        """Refine the hypotheses and keep the one the scan agrees with best.
+
+        Best is accepted first, then the most agreement less the contradictions: the
+        scan below the model, and the pixels of the segmented part (`grouping`) that the
+        posed model leaves unexplained (a bracket flipped end for end puts its hole
+        where the scan shows its plate).
+        """
+        grouping = candidate.mask if grouping is None else grouping
         best, best_key = None, None
         for hypothesis in hypotheses:
             points = self.source_points(state, hypothesis.pose)
@@ -257,12 +285,13 @@ class Locator:
                 continue
             refined = self.refine(state, points, hypothesis.pose)
             verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
-                                  state.camera)
+                                  state.camera, state.floor_mm)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
                                     verdict.footprint)
-            key = (verdict.accepted, verdict.confidence - verdict.violated, -refined.rmse_mm)
+            key = (verdict.accepted, verdict.confidence - verdict.violated - unexplained_share(grouping, verdict),
+                   -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:

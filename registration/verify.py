@@ -73,6 +73,10 @@ class VerifyConfig:
     overhang_px : int
         A surface higher than the part just outside its outline may reach this far in
         over it unseen: missing footprint pixels there count as shadowed.
+    floor_tolerance_mm : float
+        No part reaches deeper than this below the floor (the lowest surface the scan
+        shows, or the bin's floor): a pose that does (a bracket's leg put pointing down
+        where the scan cannot see it) is refused.
     """
 
     agree_mm: float = 0.5
@@ -88,6 +92,7 @@ class VerifyConfig:
     max_continued: float = 0.25
     min_ring_measured: float = 0.2
     overhang_px: int = 4
+    floor_tolerance_mm: float = 1.0
 
 
 @dataclass
@@ -116,6 +121,10 @@ class Verdict:
     shadowed : float
         Footprint pixels missing in the shadow of other surfaces (something higher
         close by, perhaps lying on the part), over all judged pixels.
+    sunk_mm : float
+        How far the posed model reaches below the floor (0 if it does not, or no floor was given).
+    agree : (H, W) bool ndarray
+        The judged pixels where scan and model agree.
     """
 
     confidence: float
@@ -128,6 +137,8 @@ class Verdict:
     model_heights: np.ndarray
     accepted: bool
     shadowed: float = 0.0
+    sunk_mm: float = 0.0
+    agree: np.ndarray | None = None
 
 
 class PosedModel:
@@ -143,7 +154,12 @@ class PosedModel:
         from scanner.ivc3d import raycasting_scene
 
         self.scene = raycasting_scene([mesh])
+        self.vertices = np.asarray(mesh.vertices, dtype=float)
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
+
+    def lowest_mm(self, pose: np.ndarray) -> float:
+        """Height of the model's lowest point at `pose`."""
+        return float((self.vertices @ pose[2, :3] + pose[2, 3]).min())
 
     def heights(self, pose: np.ndarray, calibration: Calibration) -> np.ndarray:
         """(H, W) heights of the model at `pose` seen from straight above; NaN off the model."""
@@ -174,7 +190,7 @@ class PosedModel:
 
 
 def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibration: Calibration,
-                config: VerifyConfig, camera: Camera | None = None) -> Verdict:
+                config: VerifyConfig, camera: Camera | None = None, floor_mm: float | None = None) -> Verdict:
     """Compare the scan with the model raycast at `pose` (see the module's description).
 
     Parameters
@@ -188,6 +204,8 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     camera : Camera, optional
         The scanner's triangulation geometry, to tell shadows from missing surface;
         without it every missing pixel is taken for a shadow.
+    floor_mm : float, optional
+        The floor the parts lie on; a model reaching below it is refused.
     """
     model_heights = model.heights(pose, calibration)
     footprint = np.isfinite(model_heights)
@@ -195,7 +213,9 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     scanned = np.isfinite(heights)
     measured = judged & scanned
     difference = heights[measured] - model_heights[measured]
-    agree = int((np.abs(difference) <= config.agree_mm).sum())
+    agreeing = np.zeros(heights.shape, bool)
+    agreeing[measured] = np.abs(difference) <= config.agree_mm
+    agree = int(agreeing.sum())
     above = int((difference > config.agree_mm).sum())
     below = int((difference < -config.agree_mm).sum())
     edge = edge_heights(model_heights) if footprint.any() else None
@@ -213,10 +233,12 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     continued = outline_continued(heights, model_heights, footprint, config, edge)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
     confidence, covered = agree / n, above / n
+    sunk = max(0.0, floor_mm - model.lowest_mm(pose)) if floor_mm is not None else 0.0
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
-                and measured_fraction >= config.min_measured and continued <= config.max_continued)
+                and measured_fraction >= config.min_measured and continued <= config.max_continued
+                and sunk <= config.floor_tolerance_mm)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint,
-                   model_heights, accepted, shadowed / max(int(judged.sum()), 1))
+                   model_heights, accepted, shadowed / max(int(judged.sum()), 1), sunk, agreeing)
 
 
 def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration: Calibration,

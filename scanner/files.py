@@ -73,6 +73,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+        os.chmod(temporary, _FILE_MODE & ~_umask())  # mkstemp makes it private; a written file is as any other
         handle = os.fdopen(descriptor, mode, **({"encoding": "utf-8"} if mode == "w" else {}))
         yield handle
         handle.flush()
@@ -93,6 +94,15 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
                 os.unlink(temporary)
             except OSError:
                 pass
+
+
+_FILE_MODE = 0o666
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 @contextmanager

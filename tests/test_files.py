@@ -51,3 +51,10 @@ def test_a_full_disk_is_an_output_error(tmp_path):
     with pytest.raises(OutputError, match="/dev/full: cannot write"):
         write_text_atomic("/dev/full", "x" * 10)
     assert not os.path.isfile("/dev/full")
+
+
+def test_a_written_file_has_the_usual_permissions(tmp_path):
+    path = write_text_atomic(tmp_path / "out.json", "{}")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
