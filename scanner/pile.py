@@ -148,6 +148,15 @@ class PileConfig:
         ...nor turns faster than this.
     max_settle_s : float
         Simulated time after which a pile counts as settled anyway.
+    resist_rolling : bool
+        Whether contacts also resist spinning and rolling (MuJoCo's condim 6, with the
+        torsional and rolling friction below), as real contact patches do: without,
+        round parts (a dowel, a bushing on its side) roll and rock on their polygonal
+        rims for seconds. Off by default, which keeps the bundled bolt's piles as they were.
+    torsional_friction_mm : float
+        Torsional friction (MuJoCo's, a length), with `resist_rolling`.
+    rolling_friction_mm : float
+        Rolling friction (MuJoCo's, a length), with `resist_rolling`.
     """
 
     timestep_s: float = 5e-4
@@ -157,6 +166,9 @@ class PileConfig:
     settle_speed_mm_s: float = 2.0
     settle_spin_deg_s: float = 5.0
     max_settle_s: float = 4.0
+    resist_rolling: bool = False
+    torsional_friction_mm: float = 5.0
+    rolling_friction_mm: float = 0.1
 
 
 class Pile:
@@ -174,6 +186,7 @@ class Pile:
         self.bin = bin or Bin()
         self.config = config or PileConfig()
         self.poses = np.zeros((0, 4, 4))  # model -> scanner, mm
+        self.settle_time_s = 0.0  # simulated time the last `settle` took
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -230,6 +243,7 @@ class Pile:
                 velocity = data.qvel.reshape(-1, 6)
                 if np.abs(velocity[:, :3]).max() < speed_limit and np.abs(velocity[:, 3:]).max() < spin_limit:
                     break
+        self.settle_time_s = data.time
         self.poses = np.array([_qpos_to_pose(q) for q in data.qpos.reshape(-1, 7)])
         return self.poses
 
@@ -303,12 +317,13 @@ class Pile:
             + [f'<geom type="box" size="{_floats(np.asarray(m.extents) * MM / 2)}" '
                f'pos="{_floats(np.asarray(m.bounds).mean(axis=0) * MM)}"/>' for m in thick.wall_meshes()])
         density = self.part.density_kg_per_mm3 / MM**3
+        friction = _floats([c.friction, c.torsional_friction_mm * MM, c.rolling_friction_mm * MM])
         return f"""
 <mujoco model="pile">
   <option timestep="{c.timestep_s}" gravity="0 0 -9.81"/>
   <default>
-    <geom friction="{c.friction} 0.005 0.0001" solref="{c.contact_timeconst_s} 1"/>
-    <default class="part"><geom density="{density}"/></default>
+    <geom friction="{friction}" solref="{c.contact_timeconst_s} 1"/>
+    <default class="part"><geom density="{density}" condim="{6 if c.resist_rolling else 3}"/></default>
   </default>
   <asset>{assets}</asset>
   <worldbody>
