@@ -196,10 +196,16 @@ def _at_height(xy: np.ndarray, z: float) -> np.ndarray:
 
 
 def part_from_name(name: str) -> Part:
-    """The generated bolt a name like ``M8x16`` stands for (as ground truth files record it)."""
+    """The generated part a name stands for (as ground truth files record it): a zoo part
+    (`scanner.zoo`, like ``nut``) or a bolt like ``M8x16``."""
     import re
 
+    from .zoo import ZOO, zoo_part
+
+    if name.strip().lower() in ZOO:
+        return zoo_part(name)
     match = re.fullmatch(r"M(\d+(?:\.\d+)?)x(\d+(?:\.\d+)?)", name.strip(), flags=re.IGNORECASE)
     if not match:
-        raise ValueError(f"{name!r} is not the name of a generated bolt (like 'M8x16'); give the part's mesh")
+        raise ValueError(f"{name!r} is not the name of a generated part (a zoo part: {', '.join(ZOO)}; "
+                         "or a bolt like 'M8x16'); give the part's mesh")
     return hex_bolt(float(match.group(1)), float(match.group(2)))
