@@ -34,9 +34,11 @@ from .parts import CIRCLE_SEGMENTS, HEAD_CHAMFER_DEG, Part, Symmetry, bundled_bo
 from .pile import PileConfig
 
 Z_AXIS = np.array([0.0, 0.0, 1.0])
-HOLE_SAGITTA_MM = 0.05  # a hole's polygon departs from its circle by at most this (a tenth of a pixel)
-# Zoo piles resist rolling, so that round parts come to rest; the bundled bolt keeps the default piles.
-ZOO_PILE = PileConfig(resist_rolling=True)
+HOLE_SAGITTA_MM = 0.1  # a hole's polygon departs from its circle by at most this (a fifth of a pixel)
+# Piles of parts that roll or rock on round or polygonal rims resist rolling, so that they come to rest
+# (`PileConfig.resist_rolling`, which costs solver time); flat-sided parts and the bundled bolt keep the
+# default piles.
+ROLLING_PILE = PileConfig(resist_rolling=True)
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ class ZooPart:
     symmetry_class: str
     flip: bool
     build: Callable[[], Part]
-    pile: PileConfig = ZOO_PILE
+    pile: PileConfig = PileConfig()
 
     @property
     def stands(self) -> bool:
@@ -241,12 +243,13 @@ ZOO: dict[str, ZooPart] = {entry.name: entry for entry in (
             "none", False, angle_bracket),
     ZooPart("plate", "plate 30 x 20 x 3 mm with two off-centre holes, 6.6 and 4.5 mm", "none", False, holed_plate),
     ZooPart("channel", "U-channel 30 mm long, 16 wide, 10 high, 2 mm wall", "2-fold", False, u_channel),
-    ZooPart("nut", "ISO 4032 M10 hex nut, 16 mm across flats, 8.4 high, 8.5 mm bore", "6-fold+flip", True, hex_nut),
-    ZooPart("dowel", "ISO 8734 dowel pin 6 x 24 mm, chamfered ends", "axial+flip", True, dowel_pin),
+    ZooPart("nut", "ISO 4032 M10 hex nut, 16 mm across flats, 8.4 high, 8.5 mm bore", "6-fold+flip", True, hex_nut,
+            ROLLING_PILE),
+    ZooPart("dowel", "ISO 8734 dowel pin 6 x 24 mm, chamfered ends", "axial+flip", True, dowel_pin, ROLLING_PILE),
     ZooPart("bushing", "flanged bushing, bore 8, outer 12, flange 18 x 2, length 16 mm", "axial", False,
-            flanged_bushing),
-    ZooPart("bolt", "the bundled ISO 4017 M8x16 hex bolt", "nearly axial", False, bundled_bolt, PileConfig()),
-    ZooPart("washer", "ISO 7089 M8 washer, 8.4 / 16 / 1.6 mm", "thin flat", True, plain_washer),
+            flanged_bushing, ROLLING_PILE),
+    ZooPart("bolt", "the bundled ISO 4017 M8x16 hex bolt", "nearly axial", False, bundled_bolt),
+    ZooPart("washer", "ISO 7089 M8 washer, 8.4 / 16 / 1.6 mm", "thin flat", True, plain_washer, ROLLING_PILE),
 )}
 
 

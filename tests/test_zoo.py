@@ -17,7 +17,7 @@ from scanner.calibration import Calibration
 from scanner.parts import part_from_name
 from scanner.pile import Bin, Pile, PileConfig
 from scanner.scene import instance_labels, load_ground_truth
-from scanner.zoo import ZOO, clip_convex, zoo_entry, zoo_names, zoo_part
+from scanner.zoo import HOLE_SAGITTA_MM, ZOO, _sides, clip_convex, zoo_entry, zoo_names, zoo_part
 
 NAMES = zoo_names()
 FIELD_BIN = Bin.for_field_of_view(Calibration().extent_mm)  # the bin `binpick simulate` drops into
@@ -34,7 +34,7 @@ EXTENTS = {
     "washer": (16.0, 16.0, 1.6),
 }
 ON_SURFACE_MM = 0.01     # on the surface, up to rounding and the sign of points on edges
-POLYGON_MM = 0.06        # a round surface's polygon departs from its circle by at most this
+POLYGON_MM = HOLE_SAGITTA_MM + 0.01  # a round surface's polygon departs from its circle by at most this
 ASYMMETRIC_MM = 0.5      # a symmetry the part does not have moves some vertex at least this far off the surface
 
 
@@ -135,9 +135,10 @@ def test_pieces_are_convex_and_their_union_is_the_mesh(named_part):
 def test_holes_are_cut_into_one_wedge_per_edge():
     counts = {name: len(zoo_part(name).pieces) for name in NAMES}
     assert counts["channel"] == 3 and counts["dowel"] == 1 and counts["bolt"] == 2
-    assert counts["nut"] % 6 == 0 and counts["nut"] >= 12          # the bore's polygon keeps the 6 folds
-    assert counts["washer"] >= 16 and counts["bushing"] >= 32 and counts["bushing"] % 2 == 0  # flange + sleeve
-    assert counts["bracket"] >= 17 and counts["plate"] >= 32       # one wedge per hole edge, + the short leg
+    assert counts["bracket"] == _sides(5.5 / 2) + 1                 # + the short leg
+    assert counts["plate"] == _sides(6.6 / 2) + _sides(4.5 / 2)
+    assert counts["nut"] == _sides(8.5 / 2, multiple=6) >= 12       # the bore's polygon keeps the 6 folds
+    assert counts["washer"] == _sides(8.4 / 2) and counts["bushing"] == 2 * _sides(8.0 / 2)  # flange + sleeve
 
 
 def test_clip_convex_keeps_the_side_each_plane_asks_for():
@@ -171,16 +172,17 @@ def test_declared_symmetry_maps_the_part_onto_itself_and_no_more(named_part):
 
 
 # -- settling -----------------------------------------------------------------------------------------
-def assert_settled_well(part, pile: Pile, poses: np.ndarray) -> None:
-    """Inside the bin, on or above the floor, not in one another, at rest."""
+def assert_settled_well(part, pile: Pile, poses: np.ndarray, by_itself: bool = True) -> None:
+    """Inside the bin, on or above the floor, not in one another, at rest (`by_itself`: before
+    `PileConfig.max_settle_s`)."""
     bin = pile.bin
     for pose in poses:
         vertices = part.mesh.vertices @ pose[:3, :3].T + pose[:3, 3]
         assert vertices[:, 2].min() > bin.floor_z_mm - 0.1                      # not sunk into the floor
         assert np.all(np.abs(vertices[:, :2] - bin.centre_mm) < np.array(bin.inner_size_mm) / 2 + 0.1)
     assert penetration_mm(part, poses) < 0.1
-    if pile.config.resist_rolling:  # zoo piles come to rest by themselves; the bolt's piles (kept as they
-        assert pile.settle_time_s < pile.config.max_settle_s  # were) may end at max_settle_s, nearly still
+    if by_itself:
+        assert pile.settle_time_s < pile.config.max_settle_s
     again = pile.settle()                                                       # and stays there
     moved = np.linalg.norm(again[:, :3, 3] - poses[:, :3, 3], axis=1)
     turned = Rotation.from_matrix(again[:, :3, :3] @ np.transpose(poses[:, :3, :3], (0, 2, 1))).magnitude()
@@ -193,7 +195,8 @@ def test_a_dropped_pile_settles_in_the_bin(named_part, seed):
     pile = Pile(part, FIELD_BIN, ZOO[name].pile)
     poses = pile.drop(6, rng=seed)
     assert len(poses) == 6
-    assert_settled_well(part, pile, poses)
+    # the bolt's piles, kept as they were, may end at max_settle_s with a bolt still turning slowly
+    assert_settled_well(part, pile, poses, by_itself=name != "bolt")
 
 
 def test_the_penetration_check_sees_parts_in_one_another():
@@ -227,8 +230,8 @@ def test_parts_without_an_axis_stood_on_model_z_come_to_rest_physically(name, co
         assert np.all(np.abs(poses[:standing, 2, 2]) > 0.99)           # stood on a face: lies flat
 
 
-def test_zoo_piles_resist_rolling_and_the_bolt_keeps_its_piles():
-    assert all(ZOO[name].pile.resist_rolling for name in NAMES if name != "bolt")
+def test_parts_that_roll_resist_rolling_and_the_bolt_keeps_its_piles():
+    assert [name for name in NAMES if ZOO[name].pile.resist_rolling] == ["nut", "dowel", "bushing", "washer"]
     assert ZOO["bolt"].pile == PileConfig()
     bolt_xml = Pile(zoo_part("bolt"))._xml()
     assert 'friction="0.5 0.005 0.0001"' in bolt_xml and 'condim="3"' in bolt_xml
