@@ -13,6 +13,11 @@ symmetry axis (where there is one) along z. The rotational symmetry about that a
 is the part's `Symmetry` (order 0 = continuous); a part that also maps onto itself
 turned over, by a half turn about model x, has ``flip`` in its `ZooPart` entry.
 
+A part's `Part.name` is its zoo name (what ground truth records, and what
+`scanner.parts.part_from_name` resolves), but for the bundled bolt, which keeps its
+``M8x16``. Simulate its piles with its entry's `PileConfig` (``ZOO[name].pile``), as
+``binpick simulate --part NAME`` does: parts that roll there resist rolling.
+
 >>> zoo_names()
 ('bracket', 'plate', 'channel', 'nut', 'dowel', 'bushing', 'bolt', 'washer')
 >>> zoo_part("nut").symmetry.order
