@@ -38,6 +38,7 @@ from scipy.spatial import HalfspaceIntersection
 from .parts import CIRCLE_SEGMENTS, HEAD_CHAMFER_DEG, Part, Symmetry, bundled_bolt
 from .pile import PileConfig
 
+FLIP_AXIS = np.array([1.0, 0.0, 0.0])  # the flip of a part that looks the same upside down
 Z_AXIS = np.array([0.0, 0.0, 1.0])
 HOLE_SAGITTA_MM = 0.1  # a hole's polygon departs from its circle by at most this (a fifth of a pixel)
 # Piles of parts that roll or rock on round or polygonal rims resist rolling, so that they come to rest
@@ -209,7 +210,7 @@ def hex_nut(size: NutSize = NutSize()) -> Part:
         _at_height(face, 0.0), _at_height(hexagon, chamfer), _at_height(hexagon, m - chamfer), _at_height(face, m)]))
     bore = _circle(size.bore_mm / 2, _sides(size.bore_mm / 2, multiple=6))
     mesh = _difference(body, [_prism(bore, -1.0, m + 1.0)])
-    return _centred("nut", mesh, holed_pieces(body, bore), Symmetry(Z_AXIS.copy(), 6))
+    return _centred("nut", mesh, holed_pieces(body, bore), Symmetry(Z_AXIS.copy(), 6, FLIP_AXIS.copy()))
 
 
 def dowel_pin(size: DowelSize = DowelSize()) -> Part:
@@ -218,7 +219,7 @@ def dowel_pin(size: DowelSize = DowelSize()) -> Part:
     rim, end = _circle(r, CIRCLE_SEGMENTS), _circle(r - c, CIRCLE_SEGMENTS)
     mesh = trimesh.convex.convex_hull(np.vstack([
         _at_height(end, -h), _at_height(rim, -h + c), _at_height(rim, h - c), _at_height(end, h)]))
-    return _centred("dowel", mesh, [mesh.copy()], Symmetry(Z_AXIS.copy(), 0))
+    return _centred("dowel", mesh, [mesh.copy()], Symmetry(Z_AXIS.copy(), 0, FLIP_AXIS.copy()))
 
 
 def flanged_bushing(size: BushingSize = BushingSize()) -> Part:
@@ -240,7 +241,7 @@ def plain_washer(size: WasherSize = WasherSize()) -> Part:
     disc = _prism(_circle(size.outer_mm / 2, CIRCLE_SEGMENTS), -size.thickness_mm / 2, size.thickness_mm / 2)
     bore = _circle(size.inner_mm / 2, _sides(size.inner_mm / 2))
     mesh = _difference(disc, [_prism(bore, -size.thickness_mm, size.thickness_mm)])
-    return _centred("washer", mesh, holed_pieces(disc, bore), Symmetry(Z_AXIS.copy(), 0))
+    return _centred("washer", mesh, holed_pieces(disc, bore), Symmetry(Z_AXIS.copy(), 0, FLIP_AXIS.copy()))
 
 
 ZOO: dict[str, ZooPart] = {entry.name: entry for entry in (

@@ -101,3 +101,16 @@ def test_build_db_parses_a_flip(tmp_path):
 
     with pytest.raises(UserError, match="auto, none, axial"):
         _parse_symmetry("none+flip", "0,0,1", None)
+
+
+@pytest.mark.parametrize("name", ["bracket", "plate", "channel", "nut", "dowel", "bushing", "bolt", "washer"])
+def test_build_db_finds_every_zoo_part_s_symmetry(name):
+    from scanner.zoo import zoo_part
+
+    part = zoo_part(name)
+    exact = detect_symmetry(part.mesh)
+    chosen, reason = choose_symmetry(part.mesh, exact, Calibration(), DatabaseConfig())
+    assert chosen.describe() == part.symmetry.describe(), reason
+    assert chosen.dihedral == part.symmetry.dihedral
+    if name == "bolt":
+        assert exact.order == 6 and "nearly axial" in reason

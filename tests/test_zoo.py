@@ -280,7 +280,8 @@ def test_build_db_part_builds_for_the_zoo_part_with_its_declared_symmetry(tmp_pa
     out = tmp_path / "washer.npz"
     result = CliRunner().invoke(main, ["build-db", "--part", "washer", "--step", "30", "-o", str(out)])
     assert result.exit_code == 0, result.output
-    assert "templates of washer (grid" in result.output and "'order': 0" in result.output
+    # the thesis's grid at 30 deg, over half the x turns since a washer looks the same upside down
+    assert "36 templates of washer (grid" in result.output and "symmetry axial with a flip" in result.output
 
 
 @pytest.mark.parametrize("args, message", [
