@@ -195,10 +195,14 @@ def pixel_step_deg(radius_mm: float, pitch_mm: float) -> float:
 
 def count_orientations(sampling: str, step_deg: float, symmetry) -> int:
     """Templates of a sampling at `step_deg`, counted without sampling them (`database.sampling`'s rules)."""
+    flip = bool(getattr(symmetry, "dihedral", False))   # a part that looks the same upside down: half the axes
     if sampling == "grid":
-        return len(np.arange(0.0, 360.0 - 1e-9, step_deg)) * len(np.arange(0.0, 180.0 - 1e-9, step_deg))
+        return len(np.arange(0.0, (180.0 if flip else 360.0) - 1e-9, step_deg)) * len(
+            np.arange(0.0, 180.0 - 1e-9, step_deg))
     spacing = math.radians(step_deg)
     directions = max(2, int(round(4 * math.pi / (HEX_CELL * spacing**2))))
+    if flip:  # the Fibonacci lattice's points with z >= 0: z_i = 1 - (2i + 1) / n
+        directions = (directions - 1) // 2 + 1
     if symmetry.continuous:
         return directions
     return directions * len(np.arange(0.0, 360.0 / max(symmetry.order, 1) - 1e-9, step_deg))
