@@ -2,12 +2,12 @@
 
     .venv/bin/python benchmarks/memory.py [--scans 5] [--parts bolt,bracket]
 
-For each part (the bundled bolt, an angle bracket made here from two boxes, and the
-parts of `scanner.zoo` where it exists), in child processes of the ``binpick`` command:
+For each part (the bundled bolt and the parts of `scanner.zoo`; without a zoo, an
+angle bracket made here from two boxes), in child processes of the ``binpick`` command:
 
-1. ``binpick build-db PART.stl -o PART.npz`` with no other option: the step it chose,
+1. ``binpick build-db --part NAME -o NAME.npz`` with no other option: the step it chose,
    templates, the file's size, the wall time and the peak resident memory of the build;
-2. ``binpick simulate --model PART.stl`` of a few piles (not measured);
+2. ``binpick simulate --part NAME`` of a few piles (not measured);
 3. ``binpick locate`` over them: peak resident memory and the median time per scan
    (``timing_ms.total`` of the results), and `registration.evaluate`: first picks right.
 
@@ -62,7 +62,7 @@ class PartRun:
 
 
 def bracket_mesh():
-    """The issue's worst case: an L of two plates, 30 x 16 x 2 and 20 x 16 x 2 mm, no symmetry."""
+    """The issue's worst case, where there is no zoo: an L of two plates, 30 x 16 x 2 and 20 x 16 x 2 mm."""
     import trimesh
 
     base = trimesh.creation.box(BRACKET_LEGS_MM[0])
@@ -74,36 +74,17 @@ def bracket_mesh():
     return mesh
 
 
-def parts(folder: Path, wanted: list[str] | None) -> dict[str, Path | None]:
-    """STL of every part to run (None: the bundled bolt, built without a model)."""
-    found: dict[str, Path | None] = {"bolt": None}
-    path = folder / "bracket.stl"
-    bracket_mesh().export(path)
-    found["bracket"] = path
+def parts(folder: Path, wanted: list[str] | None) -> dict[str, list[str]]:
+    """The ``build-db`` / ``simulate`` arguments that name each part: the bundled bolt (none), the zoo's parts."""
     try:
-        from scanner import zoo
-    except ImportError:
-        zoo = None
-    if zoo is not None:
-        for name, part in zoo_parts(zoo):
-            path = folder / f"{name}.stl"
-            part.mesh.export(path)
-            found[name] = path
-    return {name: path for name, path in found.items() if wanted is None or name in wanted}
-
-
-def zoo_parts(zoo) -> list[tuple[str, object]]:
-    """(name, Part) of every part of the zoo, whatever form its catalogue takes."""
-    for attribute in ("zoo_parts", "all_parts", "parts"):
-        catalogue = getattr(zoo, attribute, None)
-        if callable(catalogue):
-            catalogue = catalogue()
-        if catalogue:
-            items = catalogue.items() if isinstance(catalogue, dict) else ((p.name, p) for p in catalogue)
-            return [(str(name), part) for name, part in items]
-    names = getattr(zoo, "ZOO", None) or getattr(zoo, "NAMES", None) or ()
-    make = getattr(zoo, "zoo_part", None) or getattr(zoo, "make_part", None)
-    return [(str(name), make(name)) for name in names] if make else []
+        from scanner.zoo import zoo_names
+    except ImportError:  # no zoo: the bolt and an angle bracket made here
+        path = folder / "bracket.stl"
+        bracket_mesh().export(path)
+        found = {"bolt": [], "bracket": [str(path)]}
+    else:
+        found = {"bolt": [], **{name: ["--part", name] for name in zoo_names() if name != "bolt"}}
+    return {name: args for name, args in found.items() if wanted is None or name in wanted}
 
 
 def run_measured(arguments: list[str], log: Path) -> tuple[int, float, int, float]:
@@ -120,12 +101,11 @@ def run_measured(arguments: list[str], log: Path) -> tuple[int, float, int, floa
     return child.returncode, seconds, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
 
 
-def run_part(name: str, model: Path | None, folder: Path, scans: int, options: tuple[str, ...] = ()) -> PartRun:
+def run_part(name: str, part_args: list[str], folder: Path, scans: int, options: tuple[str, ...] = ()) -> PartRun:
     run = PartRun(name if not options else f"{name} `{' '.join(options)}`")
     db = folder / f"{name}{'-'.join(options)}.npz"
-    model_args = [] if model is None else [str(model)]
     status, run.build_s, run.build_rss, run.build_cpu_s = run_measured(
-        ["build-db", *model_args, "-o", str(db), *options], folder / f"{name}.build.log")
+        ["build-db", *part_args, "-o", str(db), *options], folder / f"{name}.build.log")
     text = (folder / f"{name}.build.log").read_text()
     for line in text.splitlines():
         if line.startswith("build-db: ") and (": auto" in line or "as given" in line):
@@ -138,8 +118,9 @@ def run_part(name: str, model: Path | None, folder: Path, scans: int, options: t
     database = TemplateDatabase.load(db)
     run.templates, run.file_bytes = len(database), db.stat().st_size
     scenes = folder / f"{name}-scans"
-    simulate = ["simulate", "-o", str(scenes), "--count", str(scans), "--seed", "7", *(
-        ["--model", str(model)] if model is not None else [])]
+    model = part_args[0] if part_args and not part_args[0].startswith("--") else None
+    simulate = ["simulate", "-o", str(scenes), "--count", str(scans), "--seed", "7",
+                *(["--model", model] if model else part_args)]
     status, *_ = run_measured(simulate, folder / f"{name}.simulate.log")
     if status != 0:
         run.notes.append("simulate failed: " + (folder / f"{name}.simulate.log").read_text().strip()[-200:])
@@ -154,7 +135,7 @@ def run_part(name: str, model: Path | None, folder: Path, scans: int, options: t
     if status not in (0, 1):
         run.notes.append(f"locate exited {status}: " + (folder / f"{name}.locate.log").read_text().strip()[-200:])
         return run
-    run.right = first_picks_right(results, scenes, model)
+    run.right = first_picks_right(results, scenes, Path(model) if model else None)
     return run
 
 
@@ -214,17 +195,20 @@ def main(argv=None) -> int:
     runs = []
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        for name, model in parts(folder, args.parts.split(",") if args.parts else None).items():
+        chosen = parts(folder, args.parts.split(",") if args.parts else None)
+        for name, part_args in chosen.items():
             print(f"{name} ...", flush=True)
-            runs.append(run_part(name, model, folder, args.scans))
+            runs.append(run_part(name, part_args, folder, args.scans))
             print(table(runs[-1:]).splitlines()[-1], flush=True)
         if args.issue_case:
             print("bracket --step 5 --force ...", flush=True)
-            runs.append(run_part("bracket", folder / "bracket.stl", folder, args.scans, ("--step", "5", "--force")))
+            bracket = parts(folder, ["bracket"])["bracket"]
+            runs.append(run_part("bracket", bracket, folder, args.scans, ("--step", "5", "--force")))
             print(table(runs[-1:]).splitlines()[-1], flush=True)
     sections = [
-        "Each part at default settings, as a user runs it: `binpick build-db PART.stl -o PART.npz`, "
-        f"`binpick locate` over {args.scans} simulated piles of 15 parts (`binpick simulate --model PART.stl`), "
+        "Each part at default settings, as a user runs it: `binpick build-db --part NAME -o NAME.npz` (the bolt: "
+        f"`binpick build-db -o bolt.npz`), `binpick locate` over {args.scans} simulated piles of 15 parts "
+        "(`binpick simulate --part NAME`), "
         "`registration.evaluate` (first picks right at its loosest threshold, and confidently wrong). Peak resident memory is each child process's own `ru_maxrss` (os.wait4); build "
         "time is the command's wall time (imports included) and its CPU time (user + system, both cores); locate's time is the median of the results' "
         "`timing_ms.total` per scan. The machine is shared: times are noisy.",

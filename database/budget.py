@@ -54,9 +54,9 @@ SAMPLE_STEP_DEG = 20.0
 SAMPLE_TEMPLATES = 48
 # Dense templates (heights and masks) rendered at once by `render_compact`.
 RENDER_CHUNK_BYTES = 64 * 2**20
-# Bytes per dense template pixel while it is rendered: float32 height, mask, ray and hit buffers.
-RENDER_BYTES_PER_PX = 5 + 4 * 12
-
+# Memory of one batch of rays in `database.render.render_templates` (2 M rays: their origins and
+# directions, Open3D's hits and normals, and numpy's copies of them), measured.
+RAY_BATCH_BYTES = 150 * 10**6
 
 @dataclass(frozen=True)
 class DatabaseBudget:
@@ -212,9 +212,8 @@ def estimate(count: int, cost: TemplateCost, shape: tuple[int, int]) -> tuple[in
     """File, `locate` and build bytes of a database of `count` templates."""
     file_bytes = count * cost.file_bytes
     locate = PROCESS_BASE_BYTES + count * cost.search_bytes + SEARCH_BLOCK_BYTES_MAX + file_bytes
-    # the build holds the compact templates twice while it joins the chunks, and one chunk dense
-    chunk = min(count, max(1, RENDER_CHUNK_BYTES // (5 * shape[0] * shape[1])))
-    build = PROCESS_BASE_BYTES + 2 * file_bytes + chunk * shape[0] * shape[1] * RENDER_BYTES_PER_PX
+    # the build holds the compact templates twice while it joins the chunks, one dense chunk and one batch of rays
+    build = PROCESS_BASE_BYTES + 2 * file_bytes + RENDER_CHUNK_BYTES + RAY_BATCH_BYTES
     return int(file_bytes), int(locate), int(build)
 
 

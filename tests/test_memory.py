@@ -10,8 +10,8 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from database.budget import MAX_AUTO_STEP_DEG, THESIS_STEP_DEG, DatabaseBudget, pixel_step_deg
-from database.build import DatabaseConfig, build_database
+from database.budget import MAX_AUTO_STEP_DEG, THESIS_STEP_DEG, DatabaseBudget, count_orientations, pixel_step_deg
+from database.build import DatabaseConfig, build_database, sample_orientations
 from database.render import lowest_z
 from database.sampling import so3_rotations
 from database.store import DatabaseError
@@ -21,6 +21,7 @@ from registration.rough import (INNER_BLOCK_SHARE, OUTLINE_BLOCK_SHARE, SearchWi
                                 coarse_search, pool)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
+from scanner.parts import Symmetry
 from scanner.scene import SceneConfig, scan_pile
 from scanner.spikes import SpikeConfig, remove_spikes
 
@@ -74,6 +75,19 @@ def test_a_smaller_budget_chooses_a_coarser_step(bracket):
     assert small.step.step_deg > default.step.step_deg
     assert small.file_bytes <= 10 * 10**6 < default.file_bytes
     assert not small.problems()
+
+
+@pytest.mark.parametrize("sampling, symmetry", [
+    ("grid", Symmetry(np.array([0.0, 0.0, 1.0]), 0)),
+    ("grid", Symmetry(np.array([0.0, 0.0, 1.0]), 0, np.array([1.0, 0.0, 0.0]))),
+    ("so3", Symmetry()),
+    ("so3", Symmetry(np.array([0.0, 0.0, 1.0]), 6)),
+    ("so3", Symmetry(np.array([0.0, 0.0, 1.0]), 6, np.array([1.0, 0.0, 0.0]))),
+    ("so3", Symmetry(np.array([1.0, 0.0, 0.0]), 0)),
+], ids=["grid", "grid+flip", "none", "6-fold", "6-fold+flip", "axial-x"])
+@pytest.mark.parametrize("step", [12.0, 17.5, 30.0])
+def test_templates_are_counted_without_sampling_them(sampling, symmetry, step):
+    assert count_orientations(sampling, step, symmetry) == len(sample_orientations(sampling, step, symmetry))
 
 
 def test_the_pixel_step_is_one_pixel_at_the_rim():
