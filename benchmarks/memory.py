@@ -40,6 +40,7 @@ FILE_TARGET_BYTES = 200 * 10**6
 LOCATE_TARGET_BYTES = 2 * 10**9
 BUILD_TARGET_S = 30.0
 BOLT_DENSE_FILE_BYTES = 7.0 * 2**20   # the bolt's 5-degree database in store format 1
+LOAD_REPEATS = 5
 BRACKET_LEGS_MM = ((30.0, 16.0, 2.0), (2.0, 16.0, 20.0))
 
 
@@ -58,6 +59,8 @@ class PartRun:
     median_ms: float = float("nan")
     scans: int = 0
     right: str = "n/a"
+    load_s: float = float("nan")
+    load: float = float("nan")
     notes: list[str] = field(default_factory=list)
 
 
@@ -104,6 +107,7 @@ def run_measured(arguments: list[str], log: Path) -> tuple[int, float, int, floa
 def run_part(name: str, part_args: list[str], folder: Path, scans: int, options: tuple[str, ...] = ()) -> PartRun:
     run = PartRun(name if not options else f"{name} `{' '.join(options)}`")
     db = folder / f"{name}{'-'.join(options)}.npz"
+    run.load = os.getloadavg()[0]
     status, run.build_s, run.build_rss, run.build_cpu_s = run_measured(
         ["build-db", *part_args, "-o", str(db), *options], folder / f"{name}.build.log")
     text = (folder / f"{name}.build.log").read_text()
@@ -115,7 +119,12 @@ def run_part(name: str, part_args: list[str], folder: Path, scans: int, options:
         return run
     from database.store import TemplateDatabase
 
-    database = TemplateDatabase.load(db)
+    times = []
+    for _ in range(LOAD_REPEATS):
+        started = time.perf_counter()
+        database = TemplateDatabase.load(db)
+        times.append(time.perf_counter() - started)
+    run.load_s = statistics.median(times)
     run.templates, run.file_bytes = len(database), db.stat().st_size
     scenes = folder / f"{name}-scans"
     model = part_args[0] if part_args and not part_args[0].startswith("--") else None
@@ -154,13 +163,13 @@ def first_picks_right(results: Path, scenes: Path, model: Path | None) -> str:
 
 
 def table(runs: list[PartRun]) -> str:
-    rows = ["| part | step (auto) | templates | file | build wall (CPU) | build peak RSS | locate peak RSS | "
-            "locate median per scan | first picks |", "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| part | step (auto) | templates | file (load) | build wall (CPU) | build peak RSS | locate peak RSS | "
+            "locate median per scan | first picks | load |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
-        rows.append(f"| {r.name} | {r.step or '–'} | {r.templates} | {r.file_bytes / 1e6:.1f} MB | "
+        rows.append(f"| {r.name} | {r.step or '–'} | {r.templates} | {r.file_bytes / 1e6:.1f} MB ({r.load_s:.2f} s) | "
                     f"{r.build_s:.1f} s ({r.build_cpu_s:.1f} s) | "
                     f"{r.build_rss / 1e9:.2f} GB | {r.locate_rss / 1e9:.2f} GB | {r.median_ms:.0f} ms "
-                    f"({r.scans} scans) | {r.right} |")
+                    f"({r.scans} scans) | {r.right} | {r.load:.1f} |")
     return "\n".join(rows)
 
 
@@ -211,7 +220,10 @@ def main(argv=None) -> int:
         "(`binpick simulate --part NAME`), "
         "`registration.evaluate` (first picks right at its loosest threshold, and confidently wrong). Peak resident memory is each child process's own `ru_maxrss` (os.wait4); build "
         "time is the command's wall time (imports included) and its CPU time (user + system, both cores); locate's time is the median of the results' "
-        "`timing_ms.total` per scan. The machine is shared: times are noisy.",
+        "`timing_ms.total` per scan. The machine is shared with other jobs: times are noisy, and *load* is the "
+        "one-minute load average when the part's build started (2 cores: above 2, every process waits). "
+        "*load* in the file column is `TemplateDatabase.load`, median of 5 (the dense format 1 took 0.32 s "
+        "for the bolt's 7.0 MiB file, benchmarks/build_speed.py).",
         machine_line(),
         table(runs),
         "Targets (database <= 200 MB, locate <= 2 GB resident, build <= 30 s; the bolt's database no larger "

@@ -246,18 +246,20 @@ def choose_step(requested, radius_mm: float, pitch_mm: float, count_at, cost: Te
                         MAX_AUTO_STEP_DEG + 1e-9, AUTO_STEP_INCREMENT_DEG)
     steps = [finest, *(float(s) for s in coarser)]
     limits = (budget.file_bytes, budget.locate_limit(), budget.build_limit())
-    why_fine = (f"a pixel at the {radius_mm:.1f} mm rim is {pixel:.2g} deg" if pixel > THESIS_STEP_DEG
-                else f"not finer than the thesis's {THESIS_STEP_DEG:g} deg (a pixel at the {radius_mm:.1f} mm rim "
-                     f"is {pixel:.2g} deg)")
-    for n, step in enumerate(steps):
+    rim = f"a pixel at the {radius_mm:.1f} mm rim is {pixel:.2g} deg"
+    if pixel > THESIS_STEP_DEG:
+        first = f"auto: {finest:g} deg, a pixel at the {radius_mm:.1f} mm rim (finer templates would look the same)"
+    else:
+        first = f"auto: {finest:g} deg, the thesis's step, the finest the default goes ({rim})"
+    for step in steps:
         count = count_at(step)
         fits = all(b <= limit for b, limit in zip(estimate(count, cost, shape), limits)) \
             and count * cost.rays <= budget.build_rays
+        if fits and step == finest:
+            return StepChoice(step, first, pixel, True)
         if fits:
-            if n == 0:
-                return StepChoice(step, f"auto: {step:g} deg, {why_fine}", pixel, True)
-            return StepChoice(step, f"auto: {step:g} deg, the finest step whose database fits the budget "
-                                           f"({_budget_text(budget)}); {why_fine}", pixel, True)
+            return StepChoice(step, f"auto: {step:g} deg, the finest step from {finest:g} deg whose database fits "
+                                    f"the budget ({_budget_text(budget)}); {rim}", pixel, True)
     return StepChoice(MAX_AUTO_STEP_DEG, f"auto: {MAX_AUTO_STEP_DEG:g} deg, the coarsest allowed, and still over the "
                                          f"budget ({_budget_text(budget)})", pixel, True)
 
