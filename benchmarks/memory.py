@@ -164,7 +164,7 @@ def first_picks_right(results: Path, scenes: Path, model: Path | None) -> str:
 
 def table(runs: list[PartRun]) -> str:
     rows = ["| part | step (auto) | templates | file (load) | build wall (CPU) | build peak RSS | locate peak RSS | "
-            "locate median per scan | first picks | load |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "locate median per scan | first picks | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         rows.append(f"| {r.name} | {r.step or '–'} | {r.templates} | {r.file_bytes / 1e6:.1f} MB ({r.load_s:.2f} s) | "
                     f"{r.build_s:.1f} s ({r.build_cpu_s:.1f} s) | "
@@ -220,9 +220,9 @@ def main(argv=None) -> int:
         "(`binpick simulate --part NAME`), "
         "`registration.evaluate` (first picks right at its loosest threshold, and confidently wrong). Peak resident memory is each child process's own `ru_maxrss` (os.wait4); build "
         "time is the command's wall time (imports included) and its CPU time (user + system, both cores); locate's time is the median of the results' "
-        "`timing_ms.total` per scan. The machine is shared with other jobs: times are noisy, and *load* is the "
+        "`timing_ms.total` per scan. The machine is shared with other jobs: times are noisy, and *load avg* is the "
         "one-minute load average when the part's build started (2 cores: above 2, every process waits). "
-        "*load* in the file column is `TemplateDatabase.load`, median of 5 (the dense format 1 took 0.32 s "
+        "*(load)* in the file column is `TemplateDatabase.load`, median of 5 (the dense format 1 took 0.32 s "
         "for the bolt's 7.0 MiB file, benchmarks/build_speed.py).",
         machine_line(),
         table(runs),

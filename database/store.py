@@ -137,6 +137,10 @@ class CompactTemplates:
         box_area = self.boxes[:, 2].astype(np.int64) * self.boxes[:, 3]
         object.__setattr__(self, "bit_starts", np.concatenate([[0], np.cumsum((box_area + 7) // 8)]))
         object.__setattr__(self, "height_starts", np.concatenate([[0], np.cumsum(self.areas, dtype=np.int64)]))
+        # plain views of memory-mapped arrays: slicing a np.memmap costs more than reading the few bytes
+        object.__setattr__(self, "_bits", self.bits.view(np.ndarray))
+        object.__setattr__(self, "_heights", self.heights.view(np.ndarray))
+        object.__setattr__(self, "_boxes", [tuple(int(v) for v in box) for box in self.boxes])
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -185,13 +189,22 @@ class CompactTemplates:
     # -- reading ----------------------------------------------------------------------
     def cropped(self, k: int) -> tuple[tuple[int, int], np.ndarray, np.ndarray]:
         """Template `k` in its own box: (top, left), heights (rows, cols) float32 (0 off the mask), mask."""
-        top, left, rows, cols = (int(v) for v in self.boxes[k])
-        mask = np.unpackbits(self.bits[self.bit_starts[k]:self.bit_starts[k + 1]], count=rows * cols)
-        mask = mask.astype(bool).reshape(rows, cols)
+        top, left, rows, cols = self._boxes[k]
+        mask = np.unpackbits(self._bits[self.bit_starts[k]:self.bit_starts[k + 1]], count=rows * cols)
+        mask = mask.view(bool).reshape(rows, cols)
         depth = np.zeros((rows, cols), np.float32)
-        codes = self.heights[self.height_starts[k]:self.height_starts[k + 1]]
+        codes = self._heights[self.height_starts[k]:self.height_starts[k + 1]]
         depth[mask] = codes.astype(np.float32) * np.float32(self.z_step_mm)
         return (top, left), depth, mask
+
+    def template(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Template `k` on the full grid: heights (h, w) float32, mask (h, w) bool."""
+        (top, left), d, m = self.cropped(k)
+        depth = np.zeros(self.shape, np.float32)
+        mask = np.zeros(self.shape, bool)
+        depth[top:top + d.shape[0], left:left + d.shape[1]] = d
+        mask[top:top + m.shape[0], left:left + m.shape[1]] = m
+        return depth, mask
 
     def dense(self, index) -> tuple[np.ndarray, np.ndarray]:
         """Templates `index` (ints, a slice or a boolean mask) on the full grid: heights (n, h, w) float32, masks."""
@@ -269,12 +282,13 @@ class TemplateView:
         rest = ()
         if isinstance(key, tuple):
             key, rest = key[0], key[1:]
-        single = isinstance(key, (int, np.integer))
-        if single and not -len(self) <= key < len(self):
-            raise IndexError(f"template {key} out of range for {len(self)} templates")
-        depth, mask = self._templates.dense(key)
+        if isinstance(key, (int, np.integer)):
+            if not -len(self) <= key < len(self):
+                raise IndexError(f"template {key} out of range for {len(self)} templates")
+            depth, mask = self._templates.template(int(key) % len(self))
+        else:
+            depth, mask = self._templates.dense(key)
         chosen = depth if self._what == "depth" else mask
-        chosen = chosen[0] if single else chosen
         return chosen[rest] if rest else chosen
 
     def __array__(self, dtype=None, copy=None):

@@ -260,8 +260,8 @@ def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, ext
     pixel_sets = np.concatenate([x.astype(np.float32) for x in sets], axis=-2)
     scan_sets = np.concatenate([s, s * s], axis=-2)
     if patches.ndim == 2:  # shared placements: two large matrix products
-        counts = np.stack([exact_product(group, pixel_sets) for group in stack.weights.reshape(3, k, -1)])
-        sums = np.stack([exact_product(group, scan_sets) for group in stack.values.reshape(2, k, -1)])
+        counts = exact_product(stack.weights.reshape(3 * k, -1), pixel_sets).reshape(3, k, -1)
+        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
     else:                  # each template's own placements
         counts = np.einsum("gkp,ksp->gks", stack.weights, pixel_sets)
         sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
@@ -574,8 +574,8 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
     per_block = templates_per_block(len(grid), config.block_templates)
     for first in range(0, k, per_block):
         block = slice(first, min(first + per_block, k))
-        error = placement_error(index.coarse.subset(block), values, valid, candidate, config.min_coverage,
-                                min_iou=config.min_iou)
+        stack = index.coarse if per_block >= k else index.coarse.subset(block)   # a block is copied, all is not
+        error = placement_error(stack, values, valid, candidate, config.min_coverage, min_iou=config.min_iou)
         best[block] = np.argmin(error, axis=1)
         best_error[block] = error[np.arange(len(error)), best[block]]
     order = np.argsort(best_error)
