@@ -55,6 +55,8 @@ HEADER_KEYS = {"format_version": "the store format version", "calibration": "the
 CHECKSUM_KEY = "sha256"
 # Pixel pitches that differ by less than this (relative) are the same pitch.
 PITCH_RTOL = 1e-6
+# The checksum reads a mapped array this many bytes at a time, giving each chunk's pages back.
+HASH_CHUNK_BYTES = 64 * 2**20
 # Bytes of a zip member's local header before its name (PKWARE APPNOTE 4.3.7).
 ZIP_LOCAL_HEADER_BYTES = 30
 ZIP_LOCAL_SIGNATURE = b"PK\x03\x04"
@@ -227,10 +229,7 @@ class CompactTemplates:
     def release(self) -> None:
         """Give the pages of memory-mapped arrays back to the system (they are read again when needed)."""
         for name in MAPPED_ARRAYS:
-            array = getattr(self, name)
-            mapping = getattr(array, "_mmap", None)
-            if mapping is not None and hasattr(mapping, "madvise"):
-                mapping.madvise(mmap.MADV_DONTNEED)
+            release_pages(getattr(self, name))
 
     def check(self, source: str) -> None:
         """Refuse arrays that do not describe templates on the grid (a corrupt or crafted file)."""
@@ -490,8 +489,18 @@ def database_sha256(header: dict, arrays: dict[str, np.ndarray]) -> str:
     for name in ARRAYS:
         array = np.ascontiguousarray(arrays[name])
         digest.update(f"{name}:{array.dtype.str}:{array.shape}".encode())
-        digest.update(memoryview(array.reshape(-1).view(np.uint8)))
+        data = array.reshape(-1).view(np.uint8)
+        for first in range(0, len(data), HASH_CHUNK_BYTES):
+            digest.update(memoryview(data[first:first + HASH_CHUNK_BYTES]))
+            release_pages(arrays[name])   # a mapped file's pages, read once, are not kept
     return digest.hexdigest()
+
+
+def release_pages(array: np.ndarray) -> None:
+    """Give the pages of a memory-mapped array back to the system (they are read again when needed)."""
+    mapping = getattr(array, "_mmap", None)
+    if mapping is not None and hasattr(mapping, "madvise"):
+        mapping.madvise(mmap.MADV_DONTNEED)
 
 
 def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:

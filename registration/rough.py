@@ -421,7 +421,7 @@ class TemplateIndex:
             chunk = coarse_templates(depth, mask, factor, edge_px)
             weights[:, first:first + len(depth)] = chunk.weights
             outline[first:first + len(depth)] = chunk.outline
-        database.templates.release()  # read once: the fine search pages in the few templates it needs
+            database.templates.release()  # read once: the fine search pages in the few templates it needs
         coarse = TemplateStack(weights, weights[:2], outline, outline.sum(axis=1))
         return cls(database, factor, coarse, coarse_shape, edge_px, view_ids(database),
                    StoredFootprints(database.templates, edge_px))
