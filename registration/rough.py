@@ -15,7 +15,9 @@ The search is coarse to fine, and only where the candidate can be:
 
 1. `coarse_search`: every template, pooled by `coarse_factor`, at every shift that
    keeps its centre within `search_mm` of the candidate's centre, in a few matrix
-   products over all templates and shifts at once;
+   products over a block of templates and every shift at once; the blocks are as
+   large as a share of the machine's memory allows, and give the same answer
+   whatever their size (`exact_product`);
 2. `fine_search`: the best `refine_count` templates at full resolution around their
    coarse placement, each residual truncated at `robust_mm` (`truncated_depth_error`),
    with a sub-pixel peak;
@@ -555,7 +557,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
 
 def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, int],
                   config: RoughConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Step 1: every template at every shift on the pooled grid, in a few matrix products.
+    """Step 1: every template at every shift on the pooled grid, a block of templates at a time.
 
     Returns
     -------
