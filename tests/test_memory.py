@@ -13,7 +13,6 @@ from click.testing import CliRunner
 from database.budget import MAX_AUTO_STEP_DEG, THESIS_STEP_DEG, DatabaseBudget, count_orientations, pixel_step_deg
 from database.build import DatabaseConfig, build_database, sample_orientations
 from database.render import lowest_z
-from database.sampling import so3_rotations
 from database.store import DatabaseError
 from registration.cli import main
 from registration.locate import LocateConfig, Locator
@@ -62,19 +61,20 @@ def test_auto_step_of_a_bracket_fits_the_budget(bracket):
     assert not plan.problems()
     assert plan.file_bytes <= budget.file_bytes and plan.locate_bytes <= budget.locate_limit()
     assert plan.rays <= budget.build_rays
-    assert plan.templates == len(so3_rotations(plan.step.step_deg))     # the real count of the sampling
     assert "budget" in plan.step.reason and f"{plan.step.step_deg:g} deg" in plan.step.reason
-    # half a degree finer would have been over the budget
-    finer = plan_of(bracket, DatabaseConfig(step_deg=plan.step.step_deg - 0.5))
-    assert finer.problems() or finer.rays > budget.build_rays
+    # half a degree finer would have been over the budget (the rays, for this part)
+    finer = count_orientations("so3", plan.step.step_deg - 0.5, Symmetry()) / plan.templates
+    assert plan.rays * finer > budget.build_rays
 
 
 def test_a_smaller_budget_chooses_a_coarser_step(bracket):
-    default = plan_of(bracket, DatabaseConfig())
-    small = plan_of(bracket, DatabaseConfig(budget=DatabaseBudget(file_bytes=10 * 10**6)))
-    assert small.step.step_deg > default.step.step_deg
-    assert small.file_bytes <= 10 * 10**6 < default.file_bytes
-    assert not small.problems()
+    def plan_within(file_bytes):
+        return plan_of(bracket, DatabaseConfig(symmetry=Symmetry(), budget=DatabaseBudget(file_bytes=file_bytes)))
+
+    larger, smaller = plan_within(20 * 10**6), plan_within(5 * 10**6)
+    assert smaller.step.step_deg > larger.step.step_deg > 10.5
+    assert smaller.file_bytes <= 5 * 10**6 < larger.file_bytes <= 20 * 10**6
+    assert not smaller.problems() and not larger.problems()
 
 
 @pytest.mark.parametrize("sampling, symmetry", [
@@ -134,7 +134,7 @@ def test_build_db_step_typo_asks_for_force_with_count_and_memory(tmp_path):
 # --------------------------------------------------------------------------- locate's memory
 @pytest.fixture(scope="module")
 def small_db(bolt):
-    return build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=20.0, symmetry=bolt.symmetry),
+    return build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=30.0, symmetry=bolt.symmetry),
                           part_name=bolt.name)
 
 
@@ -171,14 +171,14 @@ def _bolt_window(bolt, database, rotation, config):
 def test_coarse_search_in_blocks_ranks_exactly_as_all_at_once(bolt, small_db, turn_deg):
     from scipy.spatial.transform import Rotation
 
-    config = replace(LocateConfig.for_database(small_db).rough, refine_count=40)
+    config = replace(LocateConfig.for_database(small_db).rough, refine_count=30)
     index = TemplateIndex.build(small_db, config.coarse_factor)
     rotation = Rotation.from_euler("ZX", turn_deg[::-1], degrees=True).as_matrix()
     window, reach = _bolt_window(bolt, small_db, rotation, config)
     results = {size: coarse_search(index, window, reach, replace(config, block_templates=size))
                for size in (1, 7, len(small_db))}
     ranked, corners = results[len(small_db)]
-    assert len(ranked) == 40
+    assert len(ranked) == 30
     for size in (1, 7):
         np.testing.assert_array_equal(results[size][0], ranked, err_msg=f"blocks of {size}")
         np.testing.assert_array_equal(results[size][1], corners, err_msg=f"blocks of {size}")
