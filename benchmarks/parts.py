@@ -127,12 +127,14 @@ def judge(pick, truth: dict, database, bolt: bool) -> dict:
 
 
 def evaluate(part, scene_set: SceneSet, count: int, seed: int, verbose: bool = False,
-             database_config: DatabaseConfig | None = None) -> dict:
+             step_deg: float | None = None) -> dict:
     items = scenes(part, scene_set, count, seed)
     calibration = items[0][1].calibration
     started = time.perf_counter()
-    database, _ = cached_database(part.mesh, calibration, database_config or default_database_config(part),
-                                  part.name)
+    config = default_database_config(part)
+    if step_deg is not None:
+        config = replace(config, step_deg=step_deg)
+    database, _ = cached_database(part.mesh, calibration, config, part.name)
     build_s = time.perf_counter() - started
     locator = Locator(database)
     bolt = part.name == "M8x16"
@@ -191,6 +193,7 @@ def main(argv=None) -> int:
     parser.add_argument("--count", type=int, default=20, help="piles per set (sequences: one per 8 counted)")
     parser.add_argument("--seed", type=int, default=REPORT_SEED)
     parser.add_argument("--verbose", action="store_true", help="print every scan that is not right")
+    parser.add_argument("--step", type=float, default=None, help="database step (default: build-db's)")
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "parts.md"))
     parser.add_argument("--no-report", action="store_true")
     args = parser.parse_args(argv)
@@ -207,7 +210,7 @@ def main(argv=None) -> int:
             if scene_set.standing and not can_stand(part):
                 continue
             count = max(1, args.count // scene_set.parts) if scene_set.sequence else args.count
-            results.append(evaluate(part, scene_set, count, args.seed + 1000 * (10 * i + j), args.verbose))
+            results.append(evaluate(part, scene_set, count, args.seed + 1000 * (10 * i + j), args.verbose, args.step))
             print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)

@@ -95,7 +95,7 @@ class LocateConfig:
         config = cls(
             spikes=SpikeConfig(),
             segment=SegmentConfig.for_part(diameter, database.mask.reshape(len(database), -1).sum(axis=1),
-                                           calibration),
+                                           calibration, thickness_mm=thinnest_extent_mm(database.mesh)),
             rim=RimConfig.for_part(diameter, calibration),
             rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
@@ -160,6 +160,11 @@ class ScanState:
     def set_aside(self, mask: np.ndarray, margin_px: int) -> None:
         """Leave `mask` (and `margin_px` around it) out of the search for further parts."""
         self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
+
+
+def thinnest_extent_mm(mesh) -> float:
+    """The smallest side of the part's oriented bounding box: how far it stands up from what it lies on, at least."""
+    return float(np.min(mesh.bounding_box_oriented.primitive.extents))
 
 
 def unexplained_share(grouping: np.ndarray, verdict) -> float:

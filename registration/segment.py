@@ -76,7 +76,7 @@ class SegmentConfig:
 
     @classmethod
     def for_part(cls, diameter_mm: float, template_areas_px: np.ndarray, calibration: Calibration,
-                 edge_angle_deg: float = 75.0) -> "SegmentConfig":
+                 edge_angle_deg: float = 75.0, thickness_mm: float | None = None) -> "SegmentConfig":
         """Thresholds for a part of `diameter_mm` whose templates cover `template_areas_px` pixels.
 
         Parameters
@@ -87,10 +87,16 @@ class SegmentConfig:
             Pixels of every template's mask (what a part alone shows in each orientation).
         calibration : Calibration
         edge_angle_deg : float
-            A surface steeper than this between two pixels counts as an edge.
+            A surface steeper than this between two pixels counts as an edge...
+        thickness_mm : float, optional
+            ...and so does a step of half the part's thinnest extent: a washer 1.6 mm
+            thick lying on the floor stands out by less than a 75 degree slope makes
+            between two 0.5 mm pixels.
         """
         pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
         jump = pitch * math.tan(math.radians(edge_angle_deg))
+        if thickness_mm is not None:
+            jump = min(jump, thickness_mm / 2)
         areas = np.asarray(template_areas_px)
         return cls(
             cut_depth_mm=diameter_mm,
@@ -144,8 +150,9 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
     """Structures whose top is wider than any part's: a bin rim higher than the parts, an empty floor.
 
     From the true top down: the band `top_band_mm` deep below the top is split at depth
-    edges and labelled; a label wider than `max_top_extent_mm` is set aside, and the
-    search goes on with what is left, until the top is narrow enough to be a part's.
+    edges and labelled; a label wider than `max_top_extent_mm` is set aside with the
+    outline the edges took from it (`reclaim_edges`), and the search goes on with what
+    is left, until the top is narrow enough to be a part's.
 
     Returns
     -------
@@ -159,10 +166,11 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
         band = np.isfinite(rest) & (rest > top - config.top_band_mm)
         labels = label_regions(rest, band, config.edge_jump_mm)
         wide = [r.label for r in measure.regionprops(labels)
-                if _bbox_diagonal_mm(r.bbox, calibration) > config.max_top_extent_mm]
+                if _extent_mm(r, calibration) > config.max_top_extent_mm]
         if not wide:
             break
-        found = np.isin(labels, wide)
+        # the outline that edge dilation took from it goes too: a ring of floor left round a part makes edges
+        found = reclaim_edges(np.isin(labels, wide), rest, config.edge_jump_mm)
         aside |= found
         rest[found] = np.nan
     return aside
@@ -271,7 +279,7 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     # A fragment is neither smaller than the smallest feature nor larger than a whole part (the floor).
     regions = [r for r in measure.regionprops(labels)
                if config.fragment_area_px <= r.area <= config.max_area_px
-               and _bbox_diagonal_mm(r.bbox, calibration) <= config.max_top_extent_mm]
+               and _extent_mm(r, calibration) <= config.max_top_extent_mm]
     if not regions:
         return []
     means = {r.label: float(np.nanmean(heights[tuple(r.coords.T)])) - cut_mm for r in regions}
@@ -396,6 +404,23 @@ def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: Segme
     mask = np.zeros(shape, bool)
     mask[window] = reclaim_edges(chosen, local, config.fine_edge_jump_mm)
     return mask
+
+
+def _extent_mm(region, calibration: Calibration) -> float:
+    """A label's largest extent in mm (its Feret diameter), which no part seen from above has larger than its
+    diameter; the bounding box's diagonal would be up to 1.4 times that for a compact part turned 45 degrees."""
+    diagonal = _bbox_diagonal_mm(region.bbox, calibration)
+    points = region.coords * np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
+    if len(points) < 3:
+        return diagonal
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        corners = points[ConvexHull(points).vertices]
+    except QhullError:  # all in a line
+        return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    pairwise = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
+    return float(pairwise.max())
 
 
 def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration) -> float:

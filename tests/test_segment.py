@@ -505,3 +505,37 @@ def test_segment_topmost_leaves_out_the_floor_between_the_parts_of_a_sparse_pile
     candidate = segment_topmost(scene.scan.heights, scene.scan.calibration, segment_config)
     assert candidate.mask.sum() > segment_config.fragment_area_px
     assert (candidate.mask & ~parts).sum() <= 0.02 * candidate.mask.sum()
+
+
+# -- parts other than the bolt -----------------------------------------------------------------------------------------
+def _disc(shape, centre_px, radius_px, inner_px=0.0):
+    rows, cols = np.indices(shape)
+    distance = np.hypot(rows - centre_px[0], cols - centre_px[1])
+    return (distance <= radius_px) & (distance >= inner_px)
+
+
+def test_a_compact_top_turned_45_degrees_is_not_taken_for_a_rim():
+    # a square top 14 mm a side turned 45 deg: its Feret diameter is 19.8 mm, its bounding box's diagonal 28 mm
+    calibration = Calibration()
+    config = SegmentConfig.for_part(20.0, np.array([400, 800]), calibration)   # tops over 22 mm are set aside
+    heights = np.full(calibration.shape, FLOOR_MM)
+    rows, cols = np.indices(calibration.shape)
+    heights[np.abs(rows - 100) + np.abs(cols - 100) <= 20] = 18.0
+    aside = oversized_tops(heights, calibration, config)
+    assert not aside[100, 100]
+
+
+def test_a_washer_on_the_floor_is_cut_from_it_by_an_edge_its_thickness_makes():
+    # 1.6 mm above the floor: less than the 1.87 mm a 75 deg slope makes between 0.5 mm pixels
+    calibration = Calibration()
+    areas = np.array([600, 700])
+    washer = _disc(calibration.shape, (100, 100), 16.0, 8.4)
+    heights = np.where(washer, FLOOR_MM + 1.6, FLOOR_MM)
+    plain = SegmentConfig.for_part(16.0, areas, calibration)
+    assert oversized_tops(heights, calibration, plain)[washer].all()        # the washer goes with the floor
+    thin = SegmentConfig.for_part(16.0, areas, calibration, thickness_mm=1.6)
+    assert thin.edge_jump_mm == pytest.approx(0.8)
+    aside = oversized_tops(heights, calibration, thin)
+    assert not aside[washer].any()
+    candidate = segment_topmost(heights, calibration, thin, exclude=aside)
+    assert candidate is not None and (candidate.mask & washer).sum() > 0.5 * washer.sum()
