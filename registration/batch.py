@@ -52,6 +52,8 @@ def _is_scan(path: Path) -> bool:
     name = path.name.lower()
     if any(name.endswith(suffix) for suffix in NOT_SCANS):
         return False
+    if path.suffix.lower() == ".dat":  # an iCon frame's data: the frame is found by its .xml
+        return False
     # a folder of scans holds their calibration JSONs too; .json is not a scan suffix anyway
     return path.suffix.lower() in SCAN_SUFFIXES
 

@@ -96,8 +96,10 @@ def main(verbose: bool) -> None:
               help="Calibration JSON of the virtual scanner (default: the thesis's).")
 @click.option("--model", type=click.Path(dir_okay=False),
               help="STL (or OBJ/PLY) of the part, in mm (default: the bundled M8x16 bolt).")
+@click.option("--format", "scan_format", type=click.Choice(["png", "icon"]), default="png", show_default=True,
+              help="png: NAME.png + NAME.json; icon: SICK's iCon frame NAME.xml + NAME.dat.")
 def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_deg, camera_side, noise_mm,
-             calibration_path, model):
+             calibration_path, model, scan_format):
     """Simulate settled piles, scan them with the virtual IVC-3D and write scans with ground truth."""
     from tqdm import tqdm
 
@@ -117,7 +119,7 @@ def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_d
     else:
         scenes, total = simulate_piles(count, seed, config, part), count
     for scene in tqdm(scenes, total=total, desc="simulate", unit="scan"):
-        scene.write(out_dir)
+        scene.write(out_dir, format=scan_format)
     click.echo(f"wrote {total} scan(s) to {out_dir}")
 
 

@@ -7,7 +7,9 @@ Formats (DESIGN.md, "Scan on disk"):
 - CSV/TXT height matrices in mm, as a Matlab export writes them (NaN or 0 = missing);
 - ``.npy`` height arrays in mm (NaN or 0 = missing);
 - PLY/PCD point clouds from other sensors, resampled onto the calibration's grid
-  (the highest point per pixel).
+  (the highest point per pixel);
+- SICK's iCon frames (``NAME.xml`` + ``NAME.dat``, Ranger3 / Ruler3000 / RangerE), whose
+  calibration comes from the XML's traits and the encoder marks (`scanner.icon`).
 
 Every failure raises `ScanError` (or `CalibrationError`) with the file and the problem.
 """
@@ -19,13 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from .calibration import Calibration, CalibrationError
+from .icon import ICON_SUFFIXES, read_icon, write_icon
 from .scan import Scan, ScanError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 TEXT_SUFFIXES = (".csv", ".txt")
 ARRAY_SUFFIXES = (".npy",)
 CLOUD_SUFFIXES = (".ply", ".pcd")
-SCAN_SUFFIXES = IMAGE_SUFFIXES + TEXT_SUFFIXES + ARRAY_SUFFIXES + CLOUD_SUFFIXES
+SCAN_SUFFIXES = IMAGE_SUFFIXES + TEXT_SUFFIXES + ARRAY_SUFFIXES + CLOUD_SUFFIXES + ICON_SUFFIXES
 
 
 def calibration_path(scan_path: str | Path) -> Path:
@@ -53,11 +56,12 @@ def read_scan(path: str | Path, calibration: Calibration | str | Path | None = N
     ----------
     path : str or Path
         A ``.png``/``.tif(f)`` range image, a ``.csv``/``.txt``/``.npy`` height matrix
-        in mm, or a ``.ply``/``.pcd`` point cloud.
+        in mm, a ``.ply``/``.pcd`` point cloud, or an iCon frame's ``.xml`` (or ``.dat``).
     calibration : Calibration, path or None
         The scanner calibration; by default the JSON file beside the scan. For
         height matrices and point clouds without one, the thesis's calibration is
-        used with the matrix's shape.
+        used with the matrix's shape. An iCon frame carries its own; a calibration
+        given only fills in what the frame does not say.
 
     Returns
     -------
@@ -82,6 +86,8 @@ def read_scan(path: str | Path, calibration: Calibration | str | Path | None = N
         raise ScanError(f"{path}: file is empty")
     if suffix in IMAGE_SUFFIXES:
         scan = Scan.from_raw(_read_raw_image(path), find_calibration(path, calibration), str(path))
+    elif suffix in ICON_SUFFIXES:
+        scan = read_icon(path, calibration)
     elif suffix in CLOUD_SUFFIXES:
         scan = _read_cloud(path, _optional_calibration(path, calibration))
     else:
@@ -98,14 +104,18 @@ def write_scan(scan: Scan, path: str | Path, write_calibration: bool = True) -> 
     """Write a scan; the format follows the suffix, as `read_scan` reads it.
 
     ``.png``/``.tif`` store raw 16-bit values, ``.csv``/``.txt``/``.npy`` heights in mm
-    with NaN for missing, ``.ply``/``.pcd`` the valid points. With
-    `write_calibration`, the calibration JSON is written beside the file.
+    with NaN for missing, ``.ply``/``.pcd`` the valid points, ``.xml``/``.dat`` an iCon
+    frame (both files; the calibration is in its traits and marks, and the path of the
+    ``.xml`` is returned). With `write_calibration`, the calibration JSON is written
+    beside the file (not for iCon).
     """
     import cv2
 
     path = Path(path)
     suffix = path.suffix.lower()
     path.parent.mkdir(parents=True, exist_ok=True)
+    if suffix in ICON_SUFFIXES:
+        return write_icon(scan, path)
     if suffix in IMAGE_SUFFIXES:
         if not cv2.imwrite(str(path), scan.to_raw()):
             raise ScanError(f"{path}: could not write the image")

@@ -37,11 +37,20 @@ class Scan:
         Pixel pitch and height scale; its shape equals ``heights.shape``.
     source : str
         Where the scan came from (a path, or a short description), used in messages.
+    intensity : (H, W) ndarray or None
+        The laser line's intensity (reflectance) per pixel where the sensor gives one
+        (an iCon frame's Intensity or Scatter), for overlays; None otherwise.
+    profile_gaps : list of (int, int)
+        Profiles the scanner dropped (overtrig): (row, number of missing profiles) for
+        each gap, as the reader found them; empty when none were dropped or the format
+        cannot tell.
     """
 
     heights: np.ndarray
     calibration: Calibration = field(default_factory=Calibration)
     source: str = "<array>"
+    intensity: np.ndarray | None = None
+    profile_gaps: list[tuple[int, int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         heights = np.asarray(self.heights, dtype=np.float64)
@@ -50,6 +59,12 @@ class Scan:
         heights = np.where(np.isfinite(heights), heights, np.nan)
         self.heights = heights
         self.calibration.check_image(heights.shape, self.source)
+        if self.intensity is not None:
+            self.intensity = np.asarray(self.intensity)
+            if self.intensity.shape != heights.shape:
+                raise ScanError(f"{self.source}: intensity image of shape {self.intensity.shape} does not match "
+                                f"the range image's {heights.shape}")
+        self.profile_gaps = [(int(row), int(count)) for row, count in self.profile_gaps]
 
     @property
     def valid(self) -> np.ndarray:

@@ -7,7 +7,9 @@ Two modes follow the thesis's two tests (§4):
   taken out, the rest settles again and is rescanned, until the bin is empty (Test 1).
 
 Each scene is written as ``NAME.png`` (the range image), ``NAME.json`` (its
-calibration) and ``NAME.gt.json`` (the ground truth, see `ground_truth`).
+calibration) and ``NAME.gt.json`` (the ground truth, see `ground_truth`); or, in
+SICK's iCon format, as ``NAME.xml`` + ``NAME.dat`` (the frame, its calibration in its
+traits and encoder marks) and ``NAME.gt.json``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import trimesh
 
 from .calibration import Calibration
+from .files import write_text_atomic
 from .io import write_scan
 from .ivc3d import IVC3DConfig, VirtualIVC3D, VirtualScan, cast_down, raycasting_scene
 from .parts import Part, bundled_bolt
@@ -29,6 +32,8 @@ from .scan import pixel_coordinates
 
 GROUND_TRUTH_SUFFIX = ".gt.json"
 GROUND_TRUTH_VERSION = 1
+# Scene.write's formats: the suffix of the scan file each writes.
+SCENE_FORMATS = {"png": ".png", "icon": ".xml"}
 
 
 @dataclass(frozen=True)
@@ -80,12 +85,18 @@ class Scene:
     def scan(self):
         return self.virtual.scan
 
-    def write(self, folder: str | Path) -> Path:
-        """Write ``NAME.png``, ``NAME.json`` and ``NAME.gt.json`` into `folder`; return the PNG's path."""
+    def write(self, folder: str | Path, format: str = "png") -> Path:
+        """Write the scan and ``NAME.gt.json`` into `folder`; return the scan's path.
+
+        `format` "png" writes ``NAME.png`` + ``NAME.json`` (calibration), "icon" SICK's
+        ``NAME.xml`` + ``NAME.dat``.
+        """
+        if format not in SCENE_FORMATS:
+            raise ValueError(f"unknown scene format {format!r}; expected one of {', '.join(SCENE_FORMATS)}")
         folder = Path(folder)
-        png = write_scan(self.scan, folder / f"{self.name}.png")
-        (folder / f"{self.name}{GROUND_TRUTH_SUFFIX}").write_text(json.dumps(self.truth, indent=1) + "\n")
-        return png
+        path = write_scan(self.scan, folder / f"{self.name}{SCENE_FORMATS[format]}")
+        write_text_atomic(folder / f"{self.name}{GROUND_TRUTH_SUFFIX}", json.dumps(self.truth, indent=1) + "\n")
+        return path
 
 
 def scan_pile(part: Part, poses: np.ndarray, config: SceneConfig, rng, name: str = "scene",
