@@ -76,7 +76,8 @@ def main(verbose: bool) -> None:
 # --------------------------------------------------------------------------- scanner
 @main.command()
 @click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder for NAME.png, NAME.json (calibration) and NAME.gt.json (ground truth).")
+              help="Folder for NAME.png, NAME.json (calibration) and NAME.gt.json (ground truth); "
+                   "with --format icon, NAME.xml + NAME.dat for the first two.")
 @click.option("--count", default=1, show_default=True, type=click.IntRange(min=1),
               help="Independent piles to simulate (thesis Test 2); ignored with --sequence.")
 @click.option("--parts", default=15, show_default=True, type=click.IntRange(min=0), help="Parts per pile.")

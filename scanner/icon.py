@@ -390,7 +390,8 @@ def write_icon(scan: Scan, path: str | Path, config: IconConfig | None = None) -
     resolutions as the ``a`` and ``b`` axes, and, per `config.mark`, mark data whose
     encoder values advance by the calibration's pulses per profile (skipping the
     profiles of `scan.profile_gaps` that are rows of missing data, so that a frame
-    read with its gaps filled is written with the same gaps).
+    read with its gaps filled is written with the same gaps; a scan read with
+    ``fill_gaps=False`` is written as evenly spaced rows).
     """
     return write_icon_frame(scan_to_frame(scan, config), path, config)
 
