@@ -70,7 +70,7 @@ from __future__ import annotations
 import logging
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -278,28 +278,13 @@ def frame_to_scan(frame: IconFrame, calibration: Calibration | None = None, conf
     """
     config = config or IconConfig()
     source = frame.source
-    if not frame.calibrated:
-        if frame.sensor_traits is not None:
-            raise ScanError(
-                f"{source}: uncalibrated iCon frame (sensorrangetraits): its range values are laser positions on "
-                "the sensor (sensor rows, 1/16 px), not heights in mm, and no trait turns them into mm; save "
-                "calibrated (rectified) frames from the camera, with worldrangetraits")
-        raise ScanError(f"{source}: the range component has neither worldrangetraits nor sensorrangetraits")
-    if frame.range.dtype != VALUE_TYPES["WORD"]:
-        raise ScanError(f"{source}: Range of value type {_type_name(frame.range.dtype)} is not supported; "
-                        "binpick reads 16-bit (WORD) range values")
+    _check_convertible(frame)
     unit = frame.unit_mm
     a, b, c = frame.axes()
-    if not c.scale > 0:
-        raise ScanError(f"{source}: c axis range scale {c.scale} is not positive: heights would fall as the range "
-                        "value grows, binpick expects z up")
-    if not a.scale > 0:
-        raise ScanError(f"{source}: a axis range scale {a.scale} is not positive (the x resolution)")
+    _check_axes(a, c, source)
     heights = range_to_heights(frame.range, c) * unit
     profile_distance = _profile_distance(b, unit, calibration, source)
-    encoder = None if frame.marks is None else frame.marks[:, MARK_ENCODER]
-    pulses_per_profile, missing = encoder_steps(encoder) if encoder is not None else (None, None)
-    missing = _add_overtrig(missing, frame.marks, pulses_per_profile is not None, len(heights), source)
+    pulses_per_profile, missing = mark_profiles(frame.marks, source)
     pulses_per_mm, pulses_per_profile = _pulses(pulses_per_profile, profile_distance, calibration, source)
     intensity = frame.intensity if frame.intensity is not None else frame.scatter
     gaps = profile_gaps(missing, filled=config.fill_gaps)
@@ -317,6 +302,28 @@ def frame_to_scan(frame: IconFrame, calibration: Calibration | None = None, conf
     except CalibrationError as exc:
         raise ScanError(f"{source}: the traits make no valid calibration: {exc}") from None
     return Scan(heights, cal, source, intensity=intensity, profile_gaps=gaps)
+
+
+def mark_profiles(marks: np.ndarray | None, source: str = "<frame>") -> tuple[float | None, np.ndarray | None]:
+    """Pulses per profile and the profiles dropped before each row, from the mark data.
+
+    The encoder values say both where the encoder moves (`encoder_steps`); where it
+    stands still (time triggering) the overtrig counts of the status word say how
+    many profiles were dropped. No mark data: (None, None).
+    """
+    if marks is None:
+        return None, None
+    pulses_per_profile, missing = encoder_steps(marks[:, MARK_ENCODER])
+    status = marks[:, MARK_STATUS].astype(np.int64) & 0xFFFFFFFF
+    overtrig = (status >> STATUS_OVERTRIG_SHIFT) & STATUS_OVERTRIG_MASK
+    overtrig[0] = 0  # triggers discarded before the first profile lie outside the frame
+    if pulses_per_profile is None:
+        return None, overtrig
+    disagree = np.flatnonzero((overtrig > 0) & (missing == 0))
+    if disagree.size:
+        log.warning("%s: overtrig counts at %d row(s) (first %s) where the encoder shows no dropped profile",
+                    source, disagree.size, disagree[:5].tolist())
+    return pulses_per_profile, missing
 
 
 def range_to_heights(values: np.ndarray, c: AxisTraits) -> np.ndarray:
@@ -572,7 +579,8 @@ def _count_lines(root: ET.Element, dat_path: Path, source: Path, line_bytes: int
         try:
             stated_lines = int(stated)
         except ValueError:
-            raise ScanError(f"{source}: <additionalinfo> {LINES_PARAMETER} must be an integer, got {stated!r}") from None
+            raise ScanError(f"{source}: <additionalinfo> {LINES_PARAMETER} must be an integer, "
+                            f"got {stated!r}") from None
         expected = stated_lines * line_bytes
         if dat_bytes != expected:
             word = "shorter" if dat_bytes < expected else "longer"
@@ -677,23 +685,26 @@ def _profile_distance(b: AxisTraits | None, unit: float, calibration: Calibratio
                     "give a calibration with profile_distance_mm")
 
 
-def _add_overtrig(missing: np.ndarray | None, marks: np.ndarray | None, encoder_moves: bool, rows: int,
-                  source: str) -> np.ndarray | None:
-    """Where the encoder does not move (time triggering), the overtrig count says how many profiles were dropped."""
-    if marks is None:
-        return missing
-    status = marks[:, MARK_STATUS].astype(np.int64) & 0xFFFFFFFF
-    overtrig = (status >> STATUS_OVERTRIG_SHIFT) & STATUS_OVERTRIG_MASK
-    overtrig[0] = 0  # triggers discarded before the first profile lie outside the frame
-    if not overtrig.any():
-        return missing
-    if encoder_moves:
-        disagree = np.flatnonzero((overtrig > 0) & (missing == 0))
-        if disagree.size:
-            log.warning("%s: overtrig counts at %d row(s) (first %s) where the encoder shows no dropped profile",
-                        source, disagree.size, disagree[:5].tolist())
-        return missing
-    return overtrig.astype(np.int64) if missing is None else np.maximum(missing, overtrig)
+def _check_convertible(frame: IconFrame) -> None:
+    """Refuse a frame whose range is not 16-bit heights in world units."""
+    if not frame.calibrated:
+        if frame.sensor_traits is not None:
+            raise ScanError(
+                f"{frame.source}: uncalibrated iCon frame (sensorrangetraits): its range values are laser positions "
+                "on the sensor (sensor rows, 1/16 px), not heights in mm, and no trait turns them into mm; save "
+                "calibrated (rectified) frames from the camera, with worldrangetraits")
+        raise ScanError(f"{frame.source}: the range component has neither worldrangetraits nor sensorrangetraits")
+    if frame.range.dtype != VALUE_TYPES["WORD"]:
+        raise ScanError(f"{frame.source}: Range of value type {_type_name(frame.range.dtype)} is not supported; "
+                        "binpick reads 16-bit (WORD) range values")
+
+
+def _check_axes(a: AxisTraits, c: AxisTraits, source: str) -> None:
+    if not c.scale > 0:
+        raise ScanError(f"{source}: c axis range scale {c.scale} is not positive: heights would fall as the range "
+                        "value grows, binpick expects z up")
+    if not a.scale > 0:
+        raise ScanError(f"{source}: a axis range scale {a.scale} is not positive (the x resolution)")
 
 
 def _pulses(pulses_per_profile: float | None, profile_distance: float, calibration: Calibration | None,
