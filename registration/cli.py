@@ -144,7 +144,7 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
     if not no_gt and (gt_path or gt.exists()):
         truth = load_ground_truth(gt)
         outlines = _truth_outlines(truth, scan.calibration, model)
-    save_height_picture(scan.heights, scan.calibration, out, outlines, title=str(scan_path))
+    save_height_picture(scan.heights, scan.calibration, out, outlines, title=Path(scan_path).name)
     click.echo(f"wrote {out}")
 
 
@@ -364,6 +364,7 @@ def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):
 
     from scanner.parts import part_from_name
     from scanner.scene import instance_labels
+    from scanner import style
     from scanner.show import Outline
 
     part = _load_part(model) if model else part_from_name(truth["part"])
@@ -373,12 +374,12 @@ def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):
     for record in truth["instances"]:
         k = record["id"]
         if record["id"] == truth["topmost"]:
-            color, label = "red", "topmost"
+            line, label = style.TRUTH_TOPMOST, "topmost (ground truth)"
         elif record["pickable"]:
-            color, label = "white", "nothing on it"
+            line, label = style.TRUTH_FREE, "nothing lies on it"
         else:
-            color, label = "gray", "covered"
-        outlines.append(Outline(labels == k, color, label, text=str(k)))
+            line, label = style.TRUTH_COVERED, "covered"
+        outlines.append(Outline(labels == k, line, label, text=str(k)))
     return outlines
 
 

@@ -78,7 +78,7 @@ def run_demo(out_dir: str | Path = "demo-output", seed: int = 0, step_deg: float
     database_s = time.perf_counter() - started
     locator = Locator(database)
     result = locator.locate(scene.scan)
-    overlay = save_overlay(scene.scan, result, locator, out / "demo.overlay.png")
+    overlay = save_overlay(scene.scan, result, locator, out / "demo.overlay.png", title=scan_path.name)
     results = out / "demo.results.json"
     pick = result.picks[0].to_dict() if result.picks else None
     results.write_text(json.dumps({"scan": str(scan_path), "picks": [p.to_dict() for p in result.picks],
