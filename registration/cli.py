@@ -393,5 +393,10 @@ def _load_part(model: str | None):
     return load_part(model)
 
 
+from .view import view as _view  # noqa: E402  (binpick view: a pick in 3-D)
+
+main.add_command(_view)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
