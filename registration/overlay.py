@@ -46,18 +46,23 @@ def save_overlay(scan: Scan, result: LocateResult, locator: Locator, path: str |
     title : str, optional
         Default: the scan's file name.
     """
+    return save_figure(overlay_figure(scan, result, locator.model, title), path)
+
+
+def overlay_figure(scan: Scan, result: LocateResult, model: PosedModel, title: str | None = None):
+    """The overlay as a matplotlib figure (see `save_overlay`)."""
     calibration = scan.calibration
     fig, ax = scan_figure(scan.heights.shape, calibration)
     image = draw_heights(ax, scan.heights, calibration)
     handles: dict = {}
     draw_candidates(ax, result, calibration, handles)
-    draw_picks(ax, result.picks, locator.model, calibration, handles)
+    draw_picks(ax, result.picks, model, calibration, handles)
     missing = ~np.isfinite(scan.heights)
     if missing.any():
         label, handle = missing_handle(missing.mean())
         handles[label] = handle
     finish_picture(fig, ax, image, handles, title or scan_name(scan), summary_line(result))
-    return save_figure(fig, path)
+    return fig
 
 
 def scan_name(scan: Scan) -> str:

@@ -48,6 +48,9 @@ class ViewConfig:
         Room above the pile's top (and the highest pick) in the view.
     camera_eye : (3,) tuple
         Where the camera stands, in plotly's normalised scene units (the box's centre at 0).
+    close_up : float
+        0 for the whole bin in view; else the camera looks at the best pick from this share of its
+        usual distance.
     scene_width : float
         Share of the page's width the 3-D scene takes; the colour bar goes to its right.
     """
@@ -58,8 +61,13 @@ class ViewConfig:
     approach_length_mm: float = 25.0
     axis_length_mm: float = 10.0
     headroom_mm: float = 15.0
-    camera_eye: tuple[float, float, float] = (0.55, -1.25, 0.85)
+    camera_eye: tuple[float, float, float] = (0.75, -1.55, 1.15)
+    close_up: float = 0.0
     scene_width: float = 0.9
+
+
+CLOSE_UP = 0.35
+"""``--close-up``: the camera at this share of its usual distance, looking at the best pick."""
 
 
 # --------------------------------------------------------------------------- inputs
@@ -245,7 +253,13 @@ def scene_layout(scan: Scan, picks: list[dict], low: float, high: float, config:
                   yaxis=dict(title="y [mm] (scan direction)", range=[0, span[1]]),
                   zaxis=dict(title="z [mm]", range=list(z_range)),
                   aspectmode="manual", aspectratio=dict(x=ratio[0], y=ratio[1], z=ratio[2]))
-    layout["camera"] = dict(eye=dict(zip("xyz", config.camera_eye)))
+    eye = np.array(config.camera_eye)
+    if config.close_up and picks:  # look at the best pick from nearby
+        lows = np.array([0.0, 0.0, z_range[0]])
+        centre = ((picks[0]["pose"][:3, 3] - lows) / span - 0.5) * ratio  # plotly's box: -ratio/2..ratio/2
+        layout["camera"] = dict(center=dict(zip("xyz", centre)), eye=dict(zip("xyz", centre + eye * config.close_up)))
+    else:
+        layout["camera"] = dict(eye=dict(zip("xyz", eye)))
     layout["domain"] = dict(x=[0.0, config.scene_width], y=[0.0, 1.0])  # the colour bar beside it, not on it
     return layout
 
@@ -338,14 +352,15 @@ def write_pick_glb(scene, path: str | Path) -> Path:
               help="Database whose mesh to pose (default: the bundled bolt).")
 @click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
               help="Calibration JSON (default: the one beside SCAN).")
-def view(scan_path, results_path, out, glb_path, picks, db_path, calibration_path):
+@click.option("--close-up", is_flag=True, help="Start with the camera near the best pick, not on the whole bin.")
+def view(scan_path, results_path, out, glb_path, picks, db_path, calibration_path, close_up):
     """Write a 3-D page of a scan's picks: points by height, posed models, rough poses, grasps."""
     out = Path(out) if out else Path(scan_path).with_suffix(".pick.html")
     refuse_inputs_as_outputs([out, glb_path], [scan_path, results_path, db_path, calibration_path])
     scan = read_scan(scan_path, calibration_path)
     record = read_record(results_path, scan_path)
     vertices, faces = load_mesh(db_path)
-    config = ViewConfig(picks=picks)
+    config = ViewConfig(picks=picks, close_up=CLOSE_UP if close_up else 0.0)
     write_pick_html(pick_figure(scan, record, vertices, faces, config), out)
     click.echo(f"wrote {out}")
     if glb_path:

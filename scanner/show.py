@@ -124,8 +124,8 @@ def missing_handle(fraction: float | None = None):
     from matplotlib.patches import Patch
 
     label = "no data" if fraction is None else f"no data ({fraction:.0%})"
-    return label, Patch(facecolor=style.MISSING_FACE, hatch=style.MISSING_HATCH,
-                        hatchcolor=style.MISSING_HATCH_COLOR, edgecolor="0.5", linewidth=0.5)
+    return label, Patch(facecolor=style.MISSING_FACE, hatch=style.MISSING_HATCH, edgecolor=style.MISSING_HATCH_COLOR,
+                        linewidth=0.5)
 
 
 def _halo(line: style.LineStyle) -> list:

@@ -107,6 +107,11 @@ def confidence_level(confidence: float) -> ConfidenceLevel:
     return CONFIDENCE_LEVELS[-1]
 
 
+# Charts (the notebook, the reports): the same roles on white, the refined bold and dark, the rough pink.
+CHART_REFINED = "#222222"
+CHART_ROUGH = ROUGH.color
+CHART_BAR = "#1a9850"  # a target or bar to meet: the colour of "sure"
+
 # The 3-D view (`binpick view`): the same roles in plotly's terms.
 VIEW_REFINED_COLOR = "#f2f2f2"
 VIEW_REFINED_OPACITY = 1.0

@@ -1,7 +1,9 @@
-"""The rough-vs-refined notebook runs top to bottom (on 3 scenes and a coarse database), so it cannot rot."""
+"""The rough-vs-refined notebook: committed with the outputs of `make notebook` (30 scenes, the default
+database), and run top to bottom here on 3 scenes and a coarse database, so it cannot rot."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
@@ -16,8 +18,11 @@ pytest.importorskip("ipykernel")
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "rough_vs_refined.ipynb"
-SCENES = 3
-STEP_DEG = 20
+FIGURE = REPO / "benchmarks" / "results" / "rough_vs_refined.png"
+SCENES = 3          # the suite's small set (BINPICK_NOTEBOOK_SCENES)
+STEP_DEG = 20       # and its coarse database (BINPICK_NOTEBOOK_STEP)
+DEFAULT_SCENES = 30  # what `make notebook` runs and commits (benchmarks/notebook.py)
+DEFAULT_STEP_DEG = 5
 CELL_TIMEOUT_S = 600
 
 
@@ -63,11 +68,20 @@ def executed(tmp_path_factory, request):
     return notebook
 
 
-def test_saved_without_outputs():
+def test_committed_with_the_outputs_of_make_notebook():
+    """The committed notebook shows what it found: every code cell ran, on the default run's settings,
+    and the README's figure is its main figure."""
     notebook = nbformat.read(str(NOTEBOOK), as_version=4)
     code = [cell for cell in notebook.cells if cell.cell_type == "code"]
-    assert code
-    assert all(not cell.outputs and cell.execution_count is None for cell in code)
+    assert code and all(cell.execution_count is not None for cell in code)
+    assert not [o for cell in code for o in cell.outputs if o.get("output_type") == "error"]
+    text = "\n".join(text_outputs(notebook))
+    assert f"{DEFAULT_SCENES} scenes from seed 0, database step {DEFAULT_STEP_DEG:g} deg" in text
+    assert re.search(rf"scenes evaluated: {DEFAULT_SCENES} \(\d+ picks matched\)", text)
+    main = [cell for cell in code if "main-figure" in cell.metadata.get("tags", [])]
+    assert len(main) == 1
+    png = [o["data"]["image/png"] for o in main[0].outputs if "image/png" in o.get("data", {})]
+    assert len(png) == 1 and base64.b64decode(png[0]) == FIGURE.read_bytes()
 
 
 def test_runs_without_errors(executed):
