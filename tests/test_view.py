@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
+from benchmarks.browser import BrowserConfig, HeadlessChromium, find_chromium
 from registration.cli import main
 from registration.verify import PosedModel
 from registration.view import ViewConfig, ViewError, pick_figure, posed_vertices, read_record, scene_layout
@@ -141,10 +142,9 @@ def test_bad_results_end_in_one_line(scene, tmp_path):
 @pytest.fixture(scope="module")
 def rendered(page):
     """The page opened in headless Chromium: its screenshot, its errors and the URLs it asked for."""
-    browser_module = pytest.importorskip("benchmarks.browser")
-    if browser_module.find_chromium() is None:
+    if find_chromium() is None:
         pytest.fail("chromium is not installed: run `make system`")
-    with browser_module.HeadlessChromium(browser_module.BrowserConfig(width_px=900, height_px=700)) as browser:
+    with HeadlessChromium(BrowserConfig(width_px=900, height_px=700)) as browser:
         tab = browser.open(page[0].resolve().as_uri(), ready="document.querySelector('.js-plotly-plot canvas') !== null")
         try:
             png = tab.screenshot()
