@@ -17,7 +17,7 @@ from scanner import style
 from scanner.calibration import Calibration
 from scanner.scan import Scan
 from scanner.show import (draw_confidence_tag, draw_heights, draw_outline, draw_pick_mark, finish_picture,
-                          missing_handle, save_figure, scan_figure)
+                          height_range, missing_handle, save_figure, scan_figure)
 
 from .locate import LocateResult, Locator
 from .pose import PoseEstimate
@@ -28,6 +28,7 @@ LABEL_OTHER = "refined pose, further picks"
 LABEL_ROUGH = "rough pose (NCC) of the best pick"
 LABEL_CANDIDATE = "segmented candidate"
 LABEL_REJECTED = "rejected by the depth check"
+PARTS_TOP_MARGIN_MM = 1.0
 
 
 def save_overlay(scan: Scan, result: LocateResult, locator: Locator, path: str | Path,
@@ -53,7 +54,7 @@ def overlay_figure(scan: Scan, result: LocateResult, model: PosedModel, title: s
     """The overlay as a matplotlib figure (see `save_overlay`)."""
     calibration = scan.calibration
     fig, ax = scan_figure(scan.heights.shape, calibration)
-    image = draw_heights(ax, scan.heights, calibration)
+    image = draw_heights(ax, scan.heights, calibration, vmax=parts_top(scan, result))
     handles: dict = {}
     draw_candidates(ax, result, calibration, handles)
     draw_picks(ax, result.picks, model, calibration, handles)
@@ -68,6 +69,17 @@ def overlay_figure(scan: Scan, result: LocateResult, model: PosedModel, title: s
 def scan_name(scan: Scan) -> str:
     """The scan's file name, without its folder."""
     return Path(str(scan.source)).name
+
+
+def parts_top(scan: Scan, result: LocateResult) -> float | None:
+    """Top of the colour scale: the highest segmented part where it is below the scan's own top (a bin's
+    rim above the parts then saturates, and the parts keep the whole colour map); None for the default."""
+    tops = [c.top_mm for c in result.candidates] + [p.pick_point_mm[2] for p in result.picks]
+    if not tops:
+        return None
+    low, high = height_range(scan.heights)
+    top = max(tops) + PARTS_TOP_MARGIN_MM
+    return top if low < top < high else None
 
 
 def summary_line(result: LocateResult) -> str:

@@ -48,6 +48,8 @@ class ViewConfig:
         Room above the pile's top (and the highest pick) in the view.
     camera_eye : (3,) tuple
         Where the camera stands, in plotly's normalised scene units (the box's centre at 0).
+    colour_margin_mm : float
+        The colour scale ends this far above the highest posed model.
     close_up : float
         0 for the whole bin in view; else the camera looks at the best pick from this share of its
         usual distance.
@@ -63,6 +65,7 @@ class ViewConfig:
     headroom_mm: float = 15.0
     camera_eye: tuple[float, float, float] = (0.75, -1.55, 1.15)
     close_up: float = 0.0
+    colour_margin_mm: float = 1.0
     scene_width: float = 0.9
 
 
@@ -203,15 +206,16 @@ def pick_figure(scan: Scan, record: dict, vertices: np.ndarray, faces: np.ndarra
     import plotly.graph_objects as go
 
     points = scan_points(scan, config.max_points)
+    picks = record_picks(record, config.picks)
     low, high = height_range(scan.heights)
+    colour_top = picks_top(picks, vertices, high, config)
     name = Path(str(record.get("scan") or scan.source)).name
     traces = [go.Scatter3d(x=points[:, 0], y=points[:, 1], z=points[:, 2], mode="markers", name="scan points",
                            marker=dict(size=config.point_size, color=points[:, 2], colorscale=style.HEIGHT_COLORMAP,
-                                       cmin=low, cmax=high,
+                                       cmin=low, cmax=colour_top,
                                        colorbar=dict(title=dict(text="height z [mm]", side="right"), x=0.98,
                                                      xanchor="right", len=0.6, thickness=18)),
                            hovertemplate="x %{x:.1f}<br>y %{y:.1f}<br>z %{z:.2f} mm<extra>scan</extra>")]
-    picks = record_picks(record, config.picks)
     for rank, pick in enumerate(picks, start=1):
         group = f"pick{rank}"
         refined = posed_vertices(vertices, pick["pose"])
@@ -262,6 +266,15 @@ def scene_layout(scan: Scan, picks: list[dict], low: float, high: float, config:
         layout["camera"] = dict(eye=dict(zip("xyz", eye)))
     layout["domain"] = dict(x=[0.0, config.scene_width], y=[0.0, 1.0])  # the colour bar beside it, not on it
     return layout
+
+
+def picks_top(picks: list[dict], vertices: np.ndarray, high: float, config: ViewConfig) -> float:
+    """Top of the colour scale: the highest posed model where it is below the scan's top (a bin's rim then
+    saturates and the parts keep the whole colour map), else the scan's top."""
+    if not picks:
+        return high
+    top = max(float(posed_vertices(vertices, p["pose"])[:, 2].max()) for p in picks) + config.colour_margin_mm
+    return min(top, high)
 
 
 def _mesh(go, vertices: np.ndarray, faces: np.ndarray, name: str, group: str, color: str, opacity: float):

@@ -223,7 +223,10 @@ def draw_confidence_tag(ax, xy_mm: tuple[float, float], rank: int, confidence: f
 
 def finish_picture(fig, ax, image, handles: dict, title: str | None = None, subtitle: str | None = None) -> None:
     """Colour bar beside the scene, legend below it, title above: nothing drawn over the scan."""
-    bar = fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02)
+    data = np.asarray(image.get_array(), dtype=float)
+    above = np.isfinite(data).any() and np.nanmax(data) > image.norm.vmax  # spikes, a bin's rim: saturated
+    bar = fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02, extend="max" if above else "neither",
+                       extendfrac=0.035)
     bar.set_label("height z [mm]", fontsize=style.FONT_SIZE)
     bar.ax.tick_params(labelsize=style.FONT_SIZE)
     if handles:
