@@ -173,3 +173,31 @@ def test_canvas_is_drawn(rendered):
 def test_page_logs_no_errors_and_needs_no_network(rendered):
     assert rendered["errors"] == []
     assert all(url.startswith(("file:", "data:", "blob:")) for url in rendered["requests"]), rendered["requests"]
+
+
+def test_the_model_comes_from_the_database(scene, tmp_path):
+    import trimesh
+
+    from database.store import TemplateDatabase
+
+    stl, db = tmp_path / "box.stl", tmp_path / "box.npz"
+    trimesh.creation.box((10.0, 20.0, 30.0)).export(stl, file_type="stl")
+    built = CliRunner().invoke(main, ["build-db", str(stl), "-o", str(db), "--step", "45"])
+    assert built.exit_code == 0, built.output
+    out = tmp_path / "box.html"
+    result = CliRunner().invoke(main, ["view", str(scene["scan"]), "--results", str(scene["results"]),
+                                       "--db", str(db), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    html = out.read_text()
+    database = TemplateDatabase.load(db)
+    figure = pick_figure(read_scan(scene["scan"]), scene["record"], database.mesh_vertices, database.mesh_faces)
+    refined = next(t for t in figure.data if t.name == "#1 refined pose (ICP)")
+    assert len(refined.x) == len(database.mesh_vertices) == 8  # the box's corners, not the bolt's
+    assert '"name":"#1 refined pose (ICP)"' in html
+
+
+def test_a_scan_with_nothing_to_pick_shows_the_scan_alone(scene, bolt):
+    record = {"scan": str(scene["scan"]), "status": "no_candidate", "error": None, "picks": []}
+    figure = pick_figure(read_scan(scene["scan"]), record, np.asarray(bolt.mesh.vertices), np.asarray(bolt.mesh.faces))
+    assert [t.name for t in figure.data] == ["scan points"]
+    assert "nothing to pick" in figure.layout.title.text
