@@ -362,9 +362,9 @@ def _parse_roi(text: str | None):
 def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):
     import numpy as np
 
+    from scanner import style
     from scanner.parts import part_from_name
     from scanner.scene import instance_labels
-    from scanner import style
     from scanner.show import Outline
 
     part = _load_part(model) if model else part_from_name(truth["part"])
