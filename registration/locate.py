@@ -64,6 +64,12 @@ class LocateConfig:
         Scan pixels farther than this from the rough model's surface are not given to ICP.
     source_margin_px : int
         ...nor pixels farther than this outside its footprint.
+    gripper : registration.grasp.Gripper or None
+        With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
+    pick_points : tuple of registration.grasp.PickPoint or None
+        Where to grip the part, in the model frame; None: derived from the mesh.
+    grasp : registration.grasp.GraspConfig or None
+        The grasp check's settings; None: its defaults.
     """
 
     spikes: SpikeConfig
@@ -78,6 +84,9 @@ class LocateConfig:
     bin: Bin | None = None
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
+    gripper: "Gripper | None" = None
+    pick_points: "tuple[PickPoint, ...] | None" = None
+    grasp: "GraspConfig | None" = None
 
     @classmethod
     def for_database(cls, database: TemplateDatabase, **overrides) -> "LocateConfig":
@@ -197,6 +206,14 @@ class Locator:
                     found, found_accepted = self.refine_and_verify(state, candidate, hypotheses)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
                     estimate, accepted = found, found_accepted
+            # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
+            if accepted and self.config.gripper is not None:
+                from .grasp import attach_grasp
+                with timer("grasp"):
+                    accepted = attach_grasp(estimate, state.heights,
+                                            self.model.heights(estimate.pose, state.calibration),
+                                            state.calibration, self.config, self.database)
+            # -- end of the grasp
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,

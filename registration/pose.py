@@ -59,6 +59,10 @@ class PoseEstimate:
         which may lie on the part unseen.
     candidate_mask : ndarray or None
         The segmented pixels, for pictures.
+    grasp : registration.grasp.Grasp or None
+        How the gripper picks it, where `LocateConfig.gripper` is given.
+    no_grasp : str or None
+        Why the gripper cannot pick it (a rejected part).
     """
 
     pose: np.ndarray
@@ -74,6 +78,8 @@ class PoseEstimate:
     shadowed: float = 0.0
     candidate_mask: np.ndarray | None = field(default=None, repr=False)
     footprint: np.ndarray | None = field(default=None, repr=False)
+    grasp: object | None = None
+    no_grasp: str | None = None
 
     @property
     def pick_point_mm(self) -> np.ndarray:
@@ -104,4 +110,5 @@ class PoseEstimate:
             "covered": round(float(self.covered), 4),
             "shadowed": round(float(self.shadowed), 4),
             "segmentation": int(self.segmentation),
+            "grasp": self.grasp.to_dict() if self.grasp is not None else None,
         }
