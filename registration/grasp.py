@@ -19,7 +19,7 @@ exact for a tilted approach). The bin's walls, when the bin is known, are column
 - The picked part itself may be where the gripper is meant to touch it: inside a
   suction cup's mouth (up to `seal_mm` into it), or between the jaws; it must not
   stand under a finger or reach the jaws' palm. A suction cup's mouth must also lie on
-  the part's face (`min_seal` of it within `seal_mm`).
+  the part's face (`min_seal` of its lip within `seal_mm`).
 - An approach from below, or steeper than `max_tilt_deg` from vertical, is refused.
 - A pick point with a free turn is tried every `turn_step_deg` about its approach
   (over the gripper's own symmetry: none to search for a cup, 180 deg for jaws).
@@ -39,6 +39,7 @@ import json
 import math
 import re
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -409,7 +410,10 @@ class GraspConfig:
         A suction cup's mouth must lie within this of the part's face, and the part may
         press this far into it.
     min_seal : float
-        Least fraction of the mouth's pixels on the part's face; 0 for a magnet, which needs no seal.
+        Least fraction of the pixels under the cup's lip on the part's face; 0 for a magnet,
+        which needs no seal.
+    seal_ring_mm : float
+        Width of the lip: the outer ring of the mouth that must lie on the face.
     part_margin_px : int
         Scan pixels this close to the posed part's footprint, and at its height, are the part.
     """
@@ -417,10 +421,11 @@ class GraspConfig:
     max_tilt_deg: float = 30.0
     min_clearance_mm: float = 1.0
     max_clearance_mm: float = 10.0
-    clearance_tol_mm: float = 0.01
+    clearance_tol_mm: float = 0.005
     turn_step_deg: float = 15.0
     seal_mm: float = 1.0
     min_seal: float = 0.9
+    seal_ring_mm: float = 1.0
     part_margin_px: int = 1
 
 
@@ -475,16 +480,32 @@ class Grasp:
 
 @dataclass
 class NoGrasp:
-    """Why no pick point of a part can be gripped: one reason per pick point."""
+    """Why no pick point of a part can be gripped.
 
-    reasons: list[str]
+    Attributes
+    ----------
+    reasons : list of (int, str)
+        For each pick point, its index and why.
+    """
 
-    shown: int = 4
+    reasons: list[tuple[int, str]]
 
     @property
     def reason(self) -> str:
-        more = len(self.reasons) - self.shown
-        return "no free grasp: " + "; ".join(self.reasons[:self.shown]) + (f"; and {more} more" if more > 0 else "")
+        """One line: the pick points grouped by reason, approaches out of reach last."""
+        groups: dict[str, list[int]] = {}
+        for index, text in self.reasons:  # grouped without where it collides
+            groups.setdefault(re.sub(r" at \[.*?\] mm", "", text), []).append(index)
+        ordered = sorted(groups.items(), key=lambda item: (item[0].startswith("the approach"), item[1][0]))
+        return "no free grasp: " + "; ".join(f"{_indices(indices)}: {text}" for text, indices in ordered)
+
+
+def _indices(indices: list[int]) -> str:
+    if len(indices) == 1:
+        return f"pick point {indices[0]}"
+    if len(indices) > 3:
+        return f"{len(indices)} pick points"
+    return "pick points " + ", ".join(map(str, indices))
 
 
 def plan_grasp(pose: np.ndarray, heights: np.ndarray, part_heights: np.ndarray, calibration: Calibration,
@@ -510,20 +531,20 @@ def plan_grasp(pose: np.ndarray, heights: np.ndarray, part_heights: np.ndarray, 
         Scan pixels within this of the part's surface (or below it) are the part.
     """
     config = config or GraspConfig()
-    obstacles = Obstacles.build(heights, part_heights, calibration, config, bin, agree_mm, gripper.reach_mm)
+    obstacles = Obstacles.build(heights, part_heights, calibration, config, bin, agree_mm)
     best, reasons = None, []
     for index, point in enumerate(pick_points):
         found = grasp_at(pose, point, index, obstacles, gripper, config)
         if isinstance(found, str):
-            reasons.append(f"pick point {index}: {found}")
+            reasons.append((index, found))
         elif best is None or (found.clearance_mm, -found.tilt_deg) > (best.clearance_mm, -best.tilt_deg):
             best = found
     return best if best is not None else NoGrasp(reasons)
 
 
 @dataclass
-class Obstacles:
-    """What the swept gripper is checked against, as solid columns (x, y, top z) in mm.
+class Columns:
+    """Solid columns (x, y, top z) in mm that the swept gripper is checked against.
 
     Attributes
     ----------
@@ -534,7 +555,7 @@ class Obstacles:
     part : (K, 3) ndarray
         Scan pixels of the picked part.
     surface : (P, 3) ndarray
-        Every pixel with the posed model's height (NaN off the model), for a suction cup's seal.
+        Pixels with the posed model's height (NaN off the model), for a suction cup's seal.
     """
 
     scene: np.ndarray
@@ -542,46 +563,69 @@ class Obstacles:
     part: np.ndarray
     surface: np.ndarray
 
-    def near(self, tcp: np.ndarray, approach: np.ndarray, radius_mm: float) -> "Obstacles":
-        """The columns that a sweep of `radius_mm` about the approach through `tcp` can reach (a cheap bound)."""
-        top = max((float(c[:, 2].max()) for c in (self.scene, self.wall, self.part) if len(c)),
-                  default=float(tcp[2]))
-        # the axis, seen from above, runs from below the TCP up to the top of the scene
-        up = -approach / -approach[2]
-        start = tcp[:2] - radius_mm * up[:2]
-        end = tcp[:2] + max(top - tcp[2], 0.0) * up[:2]
-        reach = radius_mm / abs(approach[2]) + radius_mm
 
-        low, high = np.minimum(start, end) - reach, np.maximum(start, end) + reach
+@dataclass
+class Obstacles:
+    """The scan split into the picked part and the rest, on the pixel grid, and the bin's walls.
 
-        def keep(columns: np.ndarray) -> np.ndarray:
-            boxed = columns[np.all((columns[:, :2] >= low) & (columns[:, :2] <= high), axis=1)]
-            return boxed[_segment_distance(boxed[:, :2], start, end) <= reach]
-        return Obstacles(keep(self.scene), keep(self.wall), keep(self.part), keep(self.surface))
+    Attributes
+    ----------
+    scene, part, surface : (H, W, 3) ndarray
+        (x, y, z) of every pixel; z is NaN where the pixel is not an obstacle (`scene`),
+        not the part (`part`), or off the posed model (`surface`, the model's heights).
+    wall : (M, 3) ndarray
+    pitch_mm : (float, float)
+        Pixel pitch in x and y.
+    top_mm : float
+        The highest column.
+    """
+
+    scene: np.ndarray
+    part: np.ndarray
+    surface: np.ndarray
+    wall: np.ndarray
+    pitch_mm: tuple[float, float]
+    top_mm: float
 
     @classmethod
     def build(cls, heights, part_heights, calibration, config: GraspConfig, bin: Bin | None,
-              agree_mm: float, reach_mm: float = 0.0) -> "Obstacles":
+              agree_mm: float) -> "Obstacles":
         x, y = pixel_coordinates(heights.shape, calibration)
         valid = np.isfinite(heights)
         footprint = np.isfinite(part_heights)
         part = np.zeros(heights.shape, bool)
         if footprint.any():
-            near = ndimage.binary_dilation(footprint, iterations=config.part_margin_px)
-            part[near & valid] = heights[near & valid] <= edge_heights(part_heights)[near & valid] + agree_mm
-        columns = np.stack([x, y, heights], axis=-1)
-        pitch = min(calibration.x_pitch_mm, calibration.y_pitch_mm)
-        wall = bin_columns(bin, pitch) if bin is not None else np.zeros((0, 3))
-        # the model's surface where a cup's mouth can be: the footprint's box, grown by the gripper's reach
-        surface = np.stack([x, y, part_heights], axis=-1)
-        if footprint.any():
-            rows, cols = np.nonzero(footprint)
-            grow_r, grow_c = (int(np.ceil(reach_mm / p)) + 1 for p in (calibration.y_pitch_mm, calibration.x_pitch_mm))
-            surface = surface[max(rows.min() - grow_r, 0):rows.max() + grow_r + 1,
-                              max(cols.min() - grow_c, 0):cols.max() + grow_c + 1]
-        return cls(columns[valid & ~part], wall, columns[part], surface.reshape(-1, 3))
+            near = ndimage.binary_dilation(footprint, iterations=config.part_margin_px) & valid
+            part[near] = heights[near] <= edge_heights(part_heights)[near] + agree_mm
+        pitch = (calibration.x_pitch_mm, calibration.y_pitch_mm)
+        wall = bin_columns(bin, min(pitch)) if bin is not None else np.zeros((0, 3))
+        top = max(float(np.nanmax(heights)) if valid.any() else -np.inf, bin.rim_z_mm if bin else -np.inf)
+        return cls(np.stack([x, y, np.where(part, np.nan, heights)], axis=-1),
+                   np.stack([x, y, np.where(part, heights, np.nan)], axis=-1),
+                   np.stack([x, y, part_heights], axis=-1), wall, pitch, top)
+
+    def near(self, tcp: np.ndarray, approach: np.ndarray, radius_mm: float) -> Columns:
+        """The columns in the box that a sweep of `radius_mm` about the approach through `tcp` can reach."""
+        # the axis, seen from above, runs from below the TCP up to the top of the scene
+        up = approach / approach[2]
+        start = tcp[:2] - radius_mm * up[:2]
+        end = tcp[:2] + max(self.top_mm - tcp[2], 0.0) * up[:2]
+        reach = radius_mm / abs(approach[2]) + radius_mm
+        low, high = np.minimum(start, end) - reach, np.maximum(start, end) + reach
+        rows, cols = self.scene.shape[:2]
+        window = (slice(int(np.clip(np.floor(low[1] / self.pitch_mm[1]), 0, rows)),
+                        int(np.clip(np.ceil(high[1] / self.pitch_mm[1]) + 1, 0, rows))),
+                  slice(int(np.clip(np.floor(low[0] / self.pitch_mm[0]), 0, cols)),
+                        int(np.clip(np.ceil(high[0] / self.pitch_mm[0]) + 1, 0, cols))))
+
+        def finite(grid: np.ndarray) -> np.ndarray:
+            flat = grid[window].reshape(-1, 3)
+            return flat[np.isfinite(flat[:, 2])]
+        wall = self.wall[np.all((self.wall[:, :2] >= low) & (self.wall[:, :2] <= high), axis=1)]
+        return Columns(finite(self.scene), wall, finite(self.part), self.surface[window].reshape(-1, 3))
 
 
+@lru_cache(maxsize=8)
 def bin_columns(bin: Bin, spacing_mm: float) -> np.ndarray:
     """The tops of the bin's four walls as columns (x, y, rim z), every `spacing_mm`."""
     columns = []
@@ -608,11 +652,11 @@ def grasp_at(pose: np.ndarray, point: PickPoint, index: int, obstacles: Obstacle
     else:
         turns = np.zeros(1)
     tcp = pose[:3, 3] + rotation @ point.position
-    obstacles = obstacles.near(tcp, approach, gripper.reach_mm + config.max_clearance_mm)
+    columns = obstacles.near(tcp, approach, gripper.reach_mm + config.max_clearance_mm)
     best, reasons = None, []
     for turn in turns:
         tool = tool_frame(tcp, approach, reference, turn)
-        found = sweep_clearance(tool, gripper, obstacles, config)
+        found = sweep_clearance(tool, gripper, columns, config)
         if isinstance(found, str):
             reasons.append(found)
         elif found < config.min_clearance_mm:
@@ -658,7 +702,7 @@ def tool_frame(tcp: np.ndarray, approach: np.ndarray, reference: np.ndarray | No
     return pose
 
 
-def sweep_clearance(tool: np.ndarray, gripper: Gripper, obstacles: Obstacles, config: GraspConfig) -> float | str:
+def sweep_clearance(tool: np.ndarray, gripper: Gripper, obstacles: Columns, config: GraspConfig) -> float | str:
     """The clearance of the gripper swept down to `tool` (mm), or what it runs into.
 
     In turn: the part itself in the gripper's way, another thing or the bin's wall in
@@ -678,9 +722,9 @@ def sweep_clearance(tool: np.ndarray, gripper: Gripper, obstacles: Obstacles, co
             at = points[hit][np.argmax(points[hit][:, 2])]
             return f"the gripper runs into {name} at {np.round(at, 1).tolist()} mm"
     if isinstance(gripper, SuctionCup) and config.min_seal > 0:
-        sealed = seal_fraction(tool, gripper.radius_mm, obstacles.surface, config.seal_mm)
+        sealed = seal_fraction(tool, gripper.radius_mm, obstacles.surface, config.seal_mm, config.seal_ring_mm)
         if sealed < config.min_seal:
-            return f"the cup's mouth lies on the part's face over {sealed:.0%} only"
+            return f"the cup's lip lies on the part's face over {sealed:.0%} of it only"
     near = np.vstack(list(columns.values()))
     grown = np.zeros(len(near), bool)
     for prism in prisms:
@@ -740,24 +784,25 @@ def lowest_on_verticals(prism: Prism, tool: np.ndarray, xy: np.ndarray, grow_mm:
     return np.where(low <= high, low, np.inf)
 
 
-def seal_fraction(tool: np.ndarray, radius_mm: float, surface: np.ndarray, seal_mm: float) -> float:
-    """Fraction of the pixels under a cup's mouth where the part's face lies within `seal_mm` of it.
+def seal_fraction(tool: np.ndarray, radius_mm: float, surface: np.ndarray, seal_mm: float,
+                  ring_mm: float) -> float:
+    """Fraction of the pixels under a cup's lip (the outer `ring_mm` of its mouth) where the part's face
+    lies within `seal_mm` of the mouth's plane.
 
     `surface` holds (x, y, model height) of pixels, NaN off the posed model.
     """
     if not len(surface):
         return 0.0
     rotation, origin = tool[:3, :3], tool[:3, 3]
-    a = np.column_stack([surface[:, :2], np.zeros(len(surface))]) - origin
-    a = a @ rotation
+    a = (np.column_stack([surface[:, :2], np.zeros(len(surface))]) - origin) @ rotation
     b = rotation[2]
     crossing = -a[:, 2] / b[2]            # where each vertical line meets the mouth's plane
-    across = a[:, :2] + crossing[:, None] * b[:2]
-    mouth = np.linalg.norm(across, axis=1) <= radius_mm
-    if not mouth.any():                   # a cup smaller than a pixel: the pixel under the TCP
-        mouth[np.argmin(np.linalg.norm(across, axis=1))] = True
-    face = surface[mouth, 2]
-    depth = a[mouth, 2] + np.where(np.isfinite(face), face, np.inf) * b[2]
+    distance = np.linalg.norm(a[:, :2] + crossing[:, None] * b[:2], axis=1)
+    lip = (distance <= radius_mm) & (distance >= radius_mm - ring_mm)
+    if not lip.any():                     # a cup smaller than a pixel: the pixel under the TCP
+        lip[np.argmin(distance)] = True
+    face = surface[lip, 2]
+    depth = a[lip, 2] + np.where(np.isfinite(face), face, np.inf) * b[2]
     return float((np.abs(depth) <= seal_mm).mean())
 
 
@@ -874,14 +919,6 @@ def _direction(value, name: str) -> np.ndarray:
     if not norm > 1e-9:
         raise ValueError(f"{name} must be a direction, not zero, got {value!r}")
     return vector / norm
-
-
-def _segment_distance(points: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Distance of 2-D points from the segment start-end."""
-    along = end - start
-    length = float(along @ along)
-    t = np.clip((points - start) @ along / length, 0.0, 1.0) if length > EPS else np.zeros(len(points))
-    return np.linalg.norm(points - (start + t[:, None] * along), axis=1)
 
 
 def _perpendicular(vector: np.ndarray) -> np.ndarray:
