@@ -263,7 +263,14 @@ def _parse_symmetry(text: str, axis_text: str, declared):
 @click.option("--camera-angle", type=click.FloatRange(min=0, max=90, min_open=True, max_open=True),
               help="Triangulation angle in degrees (default: read off each scan's shadows).")
 @click.option("--camera-side", type=click.Choice(["+y", "-y"]), help="Camera side, with --camera-angle.")
-def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camera_angle, camera_side):
+@click.option("--gripper", "gripper_path", type=click.Path(dir_okay=False),
+              help="Gripper JSON (DESIGN.md): a pick is then a part it can reach, and gains a grasp.")
+@click.option("--pick-points", "pick_points_path", type=click.Path(dir_okay=False),
+              help="Pick points JSON in the model frame, with --gripper (default: derived from the mesh).")
+@click.option("--bin", "bin_path", type=click.Path(dir_okay=False),
+              help="Bin JSON (DESIGN.md): its walls are never a part, nor in the gripper's way.")
+def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camera_angle, camera_side,
+           gripper_path, pick_points_path, bin_path):
     """Find the best part to pick in each scan (files or folders) and write one JSON line per scan.
 
     Exits with status 1 if any scan failed (its line says why), 0 otherwise.
@@ -281,7 +288,10 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
     paths = scan_paths(scans)
     if not paths:
         raise UserError(f"no scans found in {' '.join(scans)}")
-    config = replace(LocateConfig.for_database(database), max_picks=picks, roi_mm=_parse_roi(roi))
+    from registration.grasp import cell_settings
+
+    config = replace(LocateConfig.for_database(database), max_picks=picks, roi_mm=_parse_roi(roi),
+                     **cell_settings(gripper_path, pick_points_path, bin_path))
     if camera_angle is not None or camera_side is not None:
         if camera_angle is None or camera_side is None:
             raise UserError("--camera-angle and --camera-side go together")
@@ -391,6 +401,10 @@ def _load_part(model: str | None):
 
     return load_part(model)
 
+
+from registration.serve import serve  # noqa: E402  (the pick server, issue 12)
+
+main.add_command(serve)
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -58,6 +58,7 @@ MAX_FACE_POINTS = 12
 SHANK_STEP_DEG = 15.0      # across-the-shank approaches, every this many degrees about the bolt's axis
 ANTIPODAL_DEG = 5.0        # two faces this close to opposite are a pair the jaws can close on
 ANTIPODAL_STEP_DEG = 30.0  # approaches about a pair's normal
+APPROACH_DRAWN_PX = 12     # pictures draw the approach from this many pixels' height above the TCP
 BOLT_NAME = re.compile(r"M\d+(?:\.\d+)?x\d+(?:\.\d+)?", re.IGNORECASE)
 
 
@@ -824,6 +825,20 @@ def attach_grasp(estimate, heights: np.ndarray, part_heights: np.ndarray, calibr
     return True
 
 
+def cell_settings(gripper_path=None, pick_points_path=None, bin_path=None) -> dict:
+    """The `LocateConfig` fields ``gripper``, ``pick_points`` and ``bin`` from their JSON files (None: unset)."""
+    if pick_points_path is not None and gripper_path is None:
+        raise ValueError("pick points (--pick-points) need a gripper (--gripper)")
+    settings = {}
+    if gripper_path is not None:
+        settings["gripper"] = Gripper.load(gripper_path)
+    if pick_points_path is not None:
+        settings["pick_points"] = tuple(load_pick_points(pick_points_path))
+    if bin_path is not None:
+        settings["bin"] = Bin.load(bin_path)
+    return settings
+
+
 _DERIVED: dict[tuple, list[PickPoint]] = {}
 
 
@@ -847,6 +862,13 @@ def grasp_outline_xy(grasp: Grasp) -> list[np.ndarray]:
     return polygons
 
 
+def approach_xy(grasp: Grasp, calibration: Calibration) -> np.ndarray:
+    """(x, y) in mm where the approach axis stands `APPROACH_DRAWN_PX` pixels' height above the TCP:
+    the approach seen from above (the TCP itself for an approach straight down)."""
+    rise = APPROACH_DRAWN_PX * max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    return grasp.xyz_mm[:2] - rise * grasp.approach[:2] / max(abs(grasp.approach[2]), EPS)
+
+
 def draw_grasp(ax, grasp: Grasp | None, calibration: Calibration, color: str = "orange") -> None:
     """Draw the gripper's footprint at the pick and its approach on a picture whose axes are in mm."""
     if grasp is None or grasp.gripper is None:
@@ -855,10 +877,7 @@ def draw_grasp(ax, grasp: Grasp | None, calibration: Calibration, color: str = "
 
     for polygon in grasp_outline_xy(grasp):
         ax.add_patch(Polygon(polygon, closed=True, fill=False, edgecolor=color, linewidth=1.2))
-    tcp = grasp.xyz_mm
-    # the approach seen from above: an arrow toward the TCP from where the gripper comes in
-    reach = 10.0 * max(calibration.x_pitch_mm, calibration.y_pitch_mm)
-    start = tcp - reach * grasp.approach / max(abs(grasp.approach[2]), EPS)
+    tcp, start = grasp.xyz_mm, approach_xy(grasp, calibration)
     ax.annotate("", xy=(tcp[0], tcp[1]), xytext=(start[0], start[1]),
                 arrowprops=dict(arrowstyle="->", color=color, linewidth=1.2))
     ax.scatter([tcp[0]], [tcp[1]], s=25, c=color, marker="o", label="grasp (TCP)")
@@ -866,17 +885,24 @@ def draw_grasp(ax, grasp: Grasp | None, calibration: Calibration, color: str = "
 
 
 def grasp_outline(grasp: Grasp, calibration: Calibration):
-    """The gripper's footprint as a `scanner.show.Outline` (pixels), for `save_height_picture`."""
-    from skimage.draw import polygon as fill_polygon
+    """The gripper's footprint and, as a line to the TCP, its approach seen from above, as a
+    `scanner.show.Outline` (pixels) for `save_height_picture`."""
+    from skimage.draw import line, polygon as fill_polygon
 
     from scanner.show import Outline
 
     mask = np.zeros(calibration.shape, bool)
+    rows, cols = calibration.shape
     for points in grasp_outline_xy(grasp):
-        rows, cols = fill_polygon(points[:, 1] / calibration.y_pitch_mm, points[:, 0] / calibration.x_pitch_mm,
-                                  calibration.shape)
-        mask[rows, cols] = True
-    return Outline(mask, "orange", f"gripper ({grasp.clearance_mm:.1f} mm clear)")
+        r, c = fill_polygon(points[:, 1] / calibration.y_pitch_mm, points[:, 0] / calibration.x_pitch_mm,
+                            calibration.shape)
+        mask[r, c] = True
+    (x0, y0), (x1, y1) = approach_xy(grasp, calibration), grasp.xyz_mm[:2]
+    r, c = line(int(round(y0 / calibration.y_pitch_mm)), int(round(x0 / calibration.x_pitch_mm)),
+                int(round(y1 / calibration.y_pitch_mm)), int(round(x1 / calibration.x_pitch_mm)))
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    mask[r[inside], c[inside]] = True
+    return Outline(mask, "orange", f"gripper and approach ({grasp.clearance_mm:.1f} mm clear)")
 
 
 # --------------------------------------------------------------------------- JSON helpers

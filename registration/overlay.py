@@ -25,6 +25,9 @@ def save_overlay(scan: Scan, result: LocateResult, locator: Locator, path: str |
             rough = np.isfinite(locator.model.heights(pick.rough_pose, scan.calibration))
             outlines.append(Outline(rough, "yellow", "rough pose (NCC)"))
         outlines.append(Outline(pick.footprint, "white", "refined pose (ICP)", text=str(rank)))
+        if pick.grasp is not None:  # the gripper's footprint and approach at the pick (issue 12)
+            from .grasp import grasp_outline
+            outlines.append(grasp_outline(pick.grasp, scan.calibration))
         r = pick.pose[1, 3] / scan.calibration.y_pitch_mm
         c = pick.pose[0, 3] / scan.calibration.x_pitch_mm
         points.append((r, c, "black", "pick point"))
