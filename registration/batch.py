@@ -60,13 +60,19 @@ def result_record(scan_name: str, result: LocateResult | None, error: str | None
     """The JSON object of one scan in DESIGN.md's results schema."""
     if error is not None:
         return {"scan": scan_name, "status": "error", "error": error, "picks": [], "timing_ms": {}}
-    return {
+    record = {
         "scan": scan_name,
         "status": "ok" if result.picks else "no_candidate",
         "error": None,
         "picks": [pick.to_dict() for pick in result.picks],
         "timing_ms": result.timing_ms,
     }
+    # parts found but out of the gripper's reach (issue 12), and why
+    unreachable = [{"xyz_mm": [round(float(v), 4) for v in r.pick_point_mm], "confidence": round(float(r.confidence), 4),
+                    "reason": r.no_grasp} for r in result.rejected if r.no_grasp]
+    if unreachable:
+        record["unreachable"] = unreachable
+    return record
 
 
 def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibration: Calibration | None = None,

@@ -493,12 +493,17 @@ class NoGrasp:
 
     @property
     def reason(self) -> str:
-        """One line: the pick points grouped by reason, approaches out of reach last."""
+        """One line: the pick points grouped by reason (details in brackets told for the first of a group
+        only), approaches out of reach last."""
         groups: dict[str, list[int]] = {}
-        for index, text in self.reasons:  # grouped without where it collides
-            groups.setdefault(re.sub(r" at \[.*?\] mm", "", text), []).append(index)
+        first: dict[str, str] = {}
+        for index, text in self.reasons:
+            key = re.sub(r" \(.*\)$", "", text)
+            groups.setdefault(key, []).append(index)
+            first.setdefault(key, text)
         ordered = sorted(groups.items(), key=lambda item: (item[0].startswith("the approach"), item[1][0]))
-        return "no free grasp: " + "; ".join(f"{_indices(indices)}: {text}" for text, indices in ordered)
+        return "no free grasp: " + "; ".join(f"{_indices(indices)}: {first[key] if len(indices) == 1 else key}"
+                                             for key, indices in ordered)
 
 
 def _indices(indices: list[int]) -> str:
@@ -661,7 +666,7 @@ def grasp_at(pose: np.ndarray, point: PickPoint, index: int, obstacles: Obstacle
         if isinstance(found, str):
             reasons.append(found)
         elif found < config.min_clearance_mm:
-            reasons.append(f"only {found:.2f} mm clear, less than {config.min_clearance_mm:g} mm")
+            reasons.append(f"less than {config.min_clearance_mm:g} mm clear ({found:.2f} mm)")
         elif best is None or found > best.clearance_mm:
             best = Grasp(tool, found, index, float(turn), gripper)
     if best is not None:
@@ -675,7 +680,7 @@ def approach_refusal(approach: np.ndarray, max_tilt_deg: float) -> str | None:
         return "the approach comes from below or the side"
     tilt = tilt_deg(approach)
     if tilt > max_tilt_deg:
-        return f"the approach is {tilt:.0f} deg from vertical, more than {max_tilt_deg:g} deg"
+        return f"the approach is more than {max_tilt_deg:g} deg from vertical ({tilt:.0f} deg)"
     return None
 
 
@@ -721,7 +726,7 @@ def sweep_clearance(tool: np.ndarray, gripper: Gripper, obstacles: Columns, conf
             hit |= intrudes(prism, tool, points, 0.0)
         if hit.any():
             at = points[hit][np.argmax(points[hit][:, 2])]
-            return f"the gripper runs into {name} at {np.round(at, 1).tolist()} mm"
+            return f"the gripper runs into {name} (at {np.round(at, 1).tolist()} mm)"
     if isinstance(gripper, SuctionCup) and config.min_seal > 0:
         sealed = seal_fraction(tool, gripper.radius_mm, obstacles.surface, config.seal_mm, config.seal_ring_mm)
         if sealed < config.min_seal:

@@ -13,6 +13,7 @@ import trimesh
 
 from database.build import DatabaseConfig, build_database
 from registration import Locator
+from registration.batch import result_record
 from registration.grasp import (GraspConfig, Grasp, Gripper, NoGrasp, ParallelJaw, PickPoint, Prism, SuctionCup,
                                 default_pick_points, load_pick_points, lowest_on_verticals, plan_grasp,
                                 save_pick_points, tool_frame)
@@ -199,7 +200,7 @@ def test_an_approach_from_below_or_too_steep_is_refused(bolt, model):
     found = plan_grasp(pose, heights, part, calibration, CUP, [up, steep])
     assert isinstance(found, NoGrasp)
     assert found.reasons == [(0, "the approach comes from below or the side"),
-                             (1, "the approach is 40 deg from vertical, more than 30 deg")]
+                             (1, "the approach is more than 30 deg from vertical (40 deg)")]
     # 40 degrees is allowed where the limit says so: the cup on the head's rim then leaves the face
     loose = GraspConfig(max_tilt_deg=45.0)
     assert isinstance(plan_grasp(pose, heights, part, calibration, CUP, [steep], loose), NoGrasp)
@@ -258,7 +259,7 @@ def test_a_suction_cup_too_wide_for_the_gap_is_refused(bolt, model, by_the_wall)
     # radius 7.8 goes in, but leaves less than the clearance asked for
     found = plan_grasp(pose, heights, part, calibration, SuctionCup(7.8, 20.0), [head_top(bolt)], magnet,
                        bin=SMALL_BIN)
-    assert isinstance(found, NoGrasp) and re.search(r"only 0\.(69|70) mm clear, less than 1 mm", found.reason)
+    assert isinstance(found, NoGrasp) and re.search(r"less than 1 mm clear \(0\.(69|70) mm\)", found.reason)
     # and a cup wider than the head's top face makes no seal on it
     found = plan_grasp(pose, heights, part, calibration, SuctionCup(7.0, 20.0), [head_top(bolt)], bin=SMALL_BIN)
     assert isinstance(found, NoGrasp) and "lip lies on the part's face" in found.reason
@@ -289,3 +290,36 @@ def test_the_part_against_the_wall_is_passed_over_for_a_free_one(bolt, database,
     result = locator.locate(alone.scan)
     assert result.picks == []
     assert any(r.no_grasp and "wall" in r.no_grasp for r in result.rejected)
+    record = result_record("alone.png", result)
+    assert record["status"] == "no_candidate" and record["picks"] == []
+    assert len(record["unreachable"]) == 1 and "runs into the bin's wall" in record["unreachable"][0]["reason"]
+    np.testing.assert_allclose(record["unreachable"][0]["xyz_mm"], against[:3, 3], atol=0.5)
+
+
+def test_binpick_locate_with_a_gripper_and_a_bin(tmp_path, bolt, by_the_wall):
+    from click.testing import CliRunner
+
+    from registration.cli import main
+
+    pose, scene = by_the_wall
+    png = scene.write(tmp_path / "scans")
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    database.save(tmp_path / "db.npz")
+    CUP.save(tmp_path / "cup.json")
+    (tmp_path / "bin.json").write_text(json.dumps(SMALL_BIN.to_dict()))
+    save_pick_points([head_top(bolt)], tmp_path / "points.json")
+    runner = CliRunner()
+    args = ["locate", str(png), "--db", str(tmp_path / "db.npz"), "-o", str(tmp_path / "out.jsonl"),
+            "--gripper", str(tmp_path / "cup.json"), "--pick-points", str(tmp_path / "points.json"),
+            "--bin", str(tmp_path / "bin.json"), "--overlay", str(tmp_path / "overlays")]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    record = json.loads((tmp_path / "out.jsonl").read_text())
+    grasp = record["picks"][0]["grasp"]
+    assert grasp["pick_point"] == 0 and abs(grasp["clearance_mm"] - (WALL_X - grasp["xyz_mm"][0] - 3.0)) < 0.03
+    assert (tmp_path / "overlays" / f"{png.stem}.overlay.png").stat().st_size > 0
+    # a gripper file that names no kind: one line, status 2
+    (tmp_path / "bad.json").write_text('{"radius_mm": 3}')
+    bad = runner.invoke(main, args[:6] + ["--gripper", str(tmp_path / "bad.json")])
+    assert bad.exit_code == 2 and "gripper kind must be 'suction' or 'parallel'" in bad.stderr
