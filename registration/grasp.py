@@ -9,7 +9,10 @@ gripper) running from the TCP back up along the approach without end: whatever
 carries the gripper is taken to be no wider than it. The scan's height field stands
 for solid columns from each pixel's height down; a column meets a prism where its top
 is above the prism's lowest point on that vertical line (`lowest_on_verticals`,
-exact for a tilted approach). The bin's walls, when the bin is known, are columns too.
+exact for a tilted approach). The bin's walls, when the bin is known, are columns too;
+without a bin, a rim the scan shows is in the height field anyway. Pixels the scanner
+did not measure are not obstacles: a laser or camera shadow hides only what is lower
+than the line of sight over what casts it, and what casts it is measured.
 
 - Anything but the picked part must keep out of the swept volume grown by a
   clearance (`GraspConfig.min_clearance_mm`). The clearance found is the largest
@@ -29,8 +32,12 @@ Pick points are given in the model frame, or derived from the mesh
 (every facet of at least `FACE_AREA_FRACTION` of the largest, centre snapped onto the
 face), approach along the inward normal; on the bolt that is the head's top face, its
 bearing face and its six flats. For a parallel gripper on the bolt: across the shank,
-half-way along it, from every `SHANK_STEP_DEG` around the axis; on any other mesh:
-across pairs of opposite flat faces no farther apart than the opening.
+half-way along it, from every `SHANK_STEP_DEG` around the axis, and across the head's
+flats from above its top; on any other mesh: across pairs of opposite flat faces no
+farther apart than the opening, from every `ANTIPODAL_STEP_DEG` around their normal.
+
+Among the pick points and turns that are free, the grasp with the most clearance is
+chosen (the less tilted on a tie).
 """
 
 from __future__ import annotations

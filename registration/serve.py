@@ -3,6 +3,7 @@
     POST /locate   a scan in, the same JSON record as a line of `binpick locate` out
     GET  /health   {"status": "ok", ...} once the database is loaded
     GET  /version  binpick's version, the database's part and checksum, the gripper
+    TCP line relay (``--line-port``): a scan's path in, ``OK X Y Z A B C CLEARANCE`` out
 
 A scan is sent in one of three forms:
 
@@ -59,6 +60,7 @@ from .locate import Locator
 log = logging.getLogger("binpick.serve")
 
 BAD_INPUT = (ScanError, CalibrationError, DatabaseError, ValueError)
+MAX_LINE_BYTES = 4096  # the line relay's longest request line
 
 
 @dataclass(frozen=True)
@@ -73,11 +75,15 @@ class ServeSettings:
         Larger request bodies are refused (413).
     database : str
         The database file, for /version.
+    line_host, line_port : str, int or None
+        Where the line relay listens (`serve_lines`); None: no relay (0: a free port).
     """
 
     timeout_s: float = 10.0
     max_body_bytes: int = 32 * 2**20
     database: str = ""
+    line_host: str = "127.0.0.1"
+    line_port: int | None = None
 
 
 class RequestError(Exception):
@@ -249,7 +255,8 @@ def too_large(max_bytes: int) -> dict:
 
 
 def create_app(locator: Locator, settings: ServeSettings | None = None):
-    """The FastAPI application around one `Locator` (one worker thread locates, in turn)."""
+    """The FastAPI application around one `Locator` (one worker thread locates, in turn); with
+    `settings.line_port`, the line relay too (`serve_lines`), started and stopped with it."""
     from fastapi import FastAPI
     from fastapi.responses import JSONResponse
 
@@ -257,9 +264,46 @@ def create_app(locator: Locator, settings: ServeSettings | None = None):
     worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="binpick-locate")
     counts = {"answered": 0, "errors": 0, "timeouts": 0}
 
+    async def answer(parse) -> tuple[int, dict]:
+        """Status and record of one request: `parse` gives its `ScanRequest`, the worker locates it in the budget."""
+        started = time.perf_counter()
+        name = "<request>"
+        try:
+            scan_request = await parse()
+            name = scan_request.name
+            budget = min(scan_request.timeout_s or settings.timeout_s, settings.timeout_s)
+            job = asyncio.get_running_loop().run_in_executor(worker, locate_record, locator, scan_request)
+            try:
+                status, record = await asyncio.wait_for(job, timeout=budget)
+            except asyncio.TimeoutError:
+                counts["timeouts"] += 1
+                status, record = 504, result_record(name, None, f"{name}: no answer within the budget of "
+                                                                f"{budget:g} s (binpick serve --timeout-s)")
+        except RequestError as exc:
+            status, record = exc.status, result_record(name, None, str(exc))
+        except BAD_INPUT as exc:
+            status, record = 400, result_record(name, None, " ".join(str(exc).split()))
+        except (BodyTooLarge, asyncio.CancelledError):
+            raise
+        except Exception as exc:  # a bug: answered and logged, and the server goes on
+            log.exception("%s: unexpected error", name)
+            status, record = 500, result_record(name, None, f"{name}: internal error ({type(exc).__name__}: {exc})")
+        counts["answered"] += 1
+        counts["errors"] += status != 200
+        log.info("%s: %d %s in %.0f ms", name, status, record["status"], (time.perf_counter() - started) * 1e3)
+        return status, record
+
     @asynccontextmanager
     async def lifespan(app):
+        relay = None
+        if settings.line_port is not None:
+            relay = await asyncio.start_server(lambda reader, writer: serve_lines(reader, writer, answer),
+                                               settings.line_host, settings.line_port, limit=MAX_LINE_BYTES)
+            host, port = relay.sockets[0].getsockname()[:2]
+            click.echo(f"binpick serve: line relay on tcp://{host}:{port}", err=True)
         yield
+        if relay is not None:
+            relay.close()
         worker.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="binpick", version=binpick_version(), lifespan=lifespan,
@@ -286,36 +330,59 @@ def create_app(locator: Locator, settings: ServeSettings | None = None):
 
     async def locate(request):
         """Locate the parts in one scan; the answer is the record of a `binpick locate` line."""
-        started = time.perf_counter()
-        name = "<request>"
-        try:
-            scan_request = await parse_request(request, settings.max_body_bytes)
-            name = scan_request.name
-            budget = min(scan_request.timeout_s or settings.timeout_s, settings.timeout_s)
-            job = asyncio.get_running_loop().run_in_executor(worker, locate_record, locator, scan_request)
-            try:
-                status, record = await asyncio.wait_for(job, timeout=budget)
-            except asyncio.TimeoutError:
-                counts["timeouts"] += 1
-                status, record = 504, result_record(name, None, f"{name}: no answer within the budget of "
-                                                                f"{budget:g} s (binpick serve --timeout-s)")
-        except RequestError as exc:
-            status, record = exc.status, result_record(name, None, str(exc))
-        except BAD_INPUT as exc:
-            status, record = 400, result_record(name, None, " ".join(str(exc).split()))
-        except (BodyTooLarge, asyncio.CancelledError):
-            raise
-        except Exception as exc:  # a bug: answered and logged, and the server goes on
-            log.exception("%s: unexpected error", name)
-            status, record = 500, result_record(name, None, f"{name}: internal error ({type(exc).__name__}: {exc})")
-        counts["answered"] += 1
-        counts["errors"] += status != 200
-        log.info("%s: %d %s in %.0f ms", name, status, record["status"], (time.perf_counter() - started) * 1e3)
+        status, record = await answer(lambda: parse_request(request, settings.max_body_bytes))
         return JSONResponse(record, status_code=status)
 
     app.add_route("/locate", locate, methods=["POST"])  # a Starlette route: the request as it came
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app
+
+
+# --------------------------------------------------------------------------- the line relay
+async def serve_lines(reader, writer, answer) -> None:
+    """One TCP client of the line relay: a line in (the path of a scan on the server), a line out.
+
+    ``OK X Y Z A B C CLEARANCE`` (the tool frame's KUKA X Y Z in mm, A B C in degrees,
+    and the clearance in mm; without a gripper the part's frame and no clearance),
+    ``NONE reason`` when nothing can be picked, ``ERROR status message`` for a bad
+    request. For controllers that speak TCP strings but not HTTP (KUKA.Ethernet KRL).
+    """
+    try:
+        while True:
+            try:
+                line = await reader.readline()
+            except ValueError:  # longer than MAX_LINE_BYTES
+                writer.write(b"ERROR 413 the line is too long\r\n")
+                break
+            if not line:
+                break
+            text = line.decode("utf-8", errors="replace").strip()
+            if not text:
+                continue
+            path = text.split(maxsplit=1)[1] if text.upper().startswith("LOCATE ") else text
+
+            async def parse(path=path) -> ScanRequest:
+                return ScanRequest(path, path=Path(path))
+            status, record = await answer(parse)
+            writer.write((line_answer(status, record) + "\r\n").encode())
+            await writer.drain()
+    except ConnectionError:
+        pass
+    finally:
+        writer.close()
+
+
+def line_answer(status: int, record: dict) -> str:
+    """The line relay's answer to one record (see `serve_lines`)."""
+    if status != 200:
+        return f"ERROR {status} {record['error']}"
+    if not record["picks"]:
+        unreachable = record.get("unreachable")
+        return "NONE " + (unreachable[0]["reason"] if unreachable else "nothing to pick")
+    pick = record["picks"][0]
+    frame = pick.get("grasp") or pick
+    values = [*frame["xyz_mm"], *frame["kuka_abc_deg"]] + ([frame["clearance_mm"]] if "clearance_mm" in frame else [])
+    return "OK " + " ".join(f"{v:.3f}" for v in values)
 
 
 async def parse_request(request, max_bytes: int) -> ScanRequest:
@@ -399,7 +466,10 @@ def listening_socket(host: str, port: int) -> socket.socket:
               help="Budget of one request; a later answer is an error (504).")
 @click.option("--max-body-mb", default=32.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Larger request bodies are refused (413).")
-def serve(db_path, gripper_path, pick_points_path, bin_path, picks, host, port, timeout_s, max_body_mb):
+@click.option("--line-port", type=click.IntRange(0, 65535),
+              help="Also answer one text line per scan on this TCP port (0: a free one), for controllers "
+                   "without HTTP: a scan's path in, 'OK X Y Z A B C CLEARANCE', 'NONE reason' or 'ERROR ...' out.")
+def serve(db_path, gripper_path, pick_points_path, bin_path, picks, host, port, timeout_s, max_body_mb, line_port):
     """Answer robots' requests for the next pick over HTTP (POST /locate, GET /health, GET /version).
 
     Ctrl-C or SIGTERM end it (exit status 0).
@@ -415,7 +485,8 @@ def serve(db_path, gripper_path, pick_points_path, bin_path, picks, host, port, 
     config = replace(LocateConfig.for_database(database), max_picks=picks,
                      **cell_settings(gripper_path, pick_points_path, bin_path))
     locator = Locator(database, config)
-    settings = ServeSettings(timeout_s=timeout_s, max_body_bytes=int(max_body_mb * 2**20), database=str(db_path))
+    settings = ServeSettings(timeout_s=timeout_s, max_body_bytes=int(max_body_mb * 2**20), database=str(db_path),
+                             line_host=host, line_port=line_port)
     sock = listening_socket(host, port)
     bound = sock.getsockname()
     url_host = f"[{bound[0]}]" if ":" in bound[0] else bound[0]

@@ -7,6 +7,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -98,7 +99,7 @@ def cell(tmp_path_factory, bolt):
 def server(cell):
     folder, _ = cell
     running = Server(["--db", str(folder / "bolt.npz"), "--gripper", str(folder / "jaws.json"), "--port", "0",
-                      "--timeout-s", "60", "--max-body-mb", str(MAX_BODY_MB)]).wait_ready()
+                      "--timeout-s", "60", "--max-body-mb", str(MAX_BODY_MB), "--line-port", "0"]).wait_ready()
     yield running
     running.stop(signal.SIGKILL)
 
@@ -222,6 +223,24 @@ def test_serve_refuses_bad_options_in_one_line(cell):
                          timeout=120)
     assert bad.returncode == 2
     assert bad.stderr.strip().count("\n") == 0 and "need a gripper" in bad.stderr
+
+
+def test_the_line_relay_answers_one_line_per_scan(client, cell, server):
+    _, scans = cell
+    path, pose = list(scans.items())[2]
+    relay = re.search(r"tcp://([\d.]+):(\d+)", "".join(server.log))
+    assert relay, "".join(server.log)
+    with socket.create_connection((relay.group(1), int(relay.group(2))), timeout=60) as connection:
+        stream = connection.makefile("rw", encoding="utf-8", newline="\r\n")
+        stream.write(f"LOCATE {path}\r\n/no/such.png\r\n")
+        stream.flush()
+        found, missing = stream.readline().split(), stream.readline()
+    assert found[0] == "OK" and len(found) == 8
+    grasp = client.post("/locate", json={"scan": str(path)}).json()["picks"][0]["grasp"]
+    np.testing.assert_allclose([float(v) for v in found[1:]],
+                               [*grasp["xyz_mm"], *grasp["kuka_abc_deg"], grasp["clearance_mm"]], atol=1e-3)
+    assert np.linalg.norm(np.array([float(v) for v in found[1:4]]) - pose[:3, 3]) < 10.0
+    assert missing.startswith("ERROR 404 /no/such.png: file not found")
 
 
 def test_sigterm_and_ctrl_c_end_it_cleanly(cell, server, client):
