@@ -478,12 +478,14 @@ def serve(db_path, gripper_path, pick_points_path, bin_path, picks, host, port, 
 
     from database.store import TemplateDatabase
 
-    from .grasp import cell_settings
+    from .grasp import cell_settings, database_pick_points
     from .locate import LocateConfig
 
     database = TemplateDatabase.load(db_path)
     config = replace(LocateConfig.for_database(database), max_picks=picks,
                      **cell_settings(gripper_path, pick_points_path, bin_path))
+    if config.gripper is not None and config.pick_points is None:
+        database_pick_points(database, config.gripper)  # a part the rule finds no pick point on: said now
     locator = Locator(database, config)
     settings = ServeSettings(timeout_s=timeout_s, max_body_bytes=int(max_body_mb * 2**20), database=str(db_path),
                              line_host=host, line_port=line_port)

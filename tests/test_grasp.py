@@ -323,3 +323,33 @@ def test_binpick_locate_with_a_gripper_and_a_bin(tmp_path, bolt, by_the_wall):
     (tmp_path / "bad.json").write_text('{"radius_mm": 3}')
     bad = runner.invoke(main, args[:6] + ["--gripper", str(tmp_path / "bad.json")])
     assert bad.exit_code == 2 and "gripper kind must be 'suction' or 'parallel'" in bad.stderr
+
+
+def test_the_overlay_draws_the_footprint_and_the_approach(bolt, model, by_the_wall):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from registration.grasp import draw_grasp, grasp_outline
+
+    pose, scene = by_the_wall
+    calibration = scene.scan.calibration
+    tilted = PickPoint(head_top(bolt).position, np.array([np.sin(np.radians(25)), 0.0, -np.cos(np.radians(25))]))
+    soft = GraspConfig(seal_mm=2.0, min_seal=0.0)  # a soft cup, tilted 25 deg on the head: its lip 1.3 mm up
+    grasp = plan_grasp(pose, scene.scan.heights, model.heights(pose, calibration), calibration, CUP, [tilted],
+                       soft, bin=SMALL_BIN)
+    assert isinstance(grasp, Grasp), grasp
+    fig, ax = plt.subplots()
+    draw_grasp(ax, grasp, calibration)
+    (ring,) = ax.patches
+    # the cup's mouth seen from above: an ellipse about the TCP, 3 mm across the tilt, 3 cos(25 deg) along it
+    offsets = ring.get_xy()[:-1] - grasp.xyz_mm[:2]
+    np.testing.assert_allclose(np.abs(offsets).max(axis=0), [3.0 * np.cos(np.radians(25)), 3.0], atol=0.01)
+    (arrow,) = ax.texts[:1]
+    assert arrow.xy == pytest.approx(tuple(grasp.xyz_mm[:2]))
+    assert arrow.xyann[0] < grasp.xyz_mm[0]  # it comes in from -x, moving toward +x
+    plt.close(fig)
+    outline = grasp_outline(grasp, calibration)
+    rows, cols = np.nonzero(outline.mask)
+    assert abs(cols.mean() * calibration.x_pitch_mm - grasp.xyz_mm[0]) < 1.5 and outline.color == "orange"

@@ -163,6 +163,9 @@ def test_a_scan_by_path_and_by_its_bytes_gives_the_record_of_a_locate_line(clien
     (dict(files={"calibration": ("c.json", "{}")}), 400, "file field \"scan\""),
     (dict(content=b"x" * int(MAX_BODY_MB * 2**20 + 10), headers={"content-type": "application/json"}),
      413, "over the server's limit"),
+    # streamed without a length: refused once past the limit
+    (dict(content=iter([b"x" * 65536] * int(MAX_BODY_MB * 16 + 2)), headers={"content-type": "application/json"}),
+     413, "over the server's limit"),
 ])
 def test_a_bad_request_gets_a_4xx_with_the_reason_and_the_server_goes_on(client, request_kwargs, status, words):
     answer = client.post("/locate", **request_kwargs)
