@@ -36,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
+import hashlib
 import json
 import logging
 import signal
@@ -73,8 +74,8 @@ class ServeSettings:
         Budget of one request, from its arrival to its answer.
     max_body_bytes : int
         Larger request bodies are refused (413).
-    database : str
-        The database file, for /version.
+    database, database_sha256 : str
+        The database file and the SHA-256 of its bytes, for /version.
     line_host, line_port : str, int or None
         Where the line relay listens (`serve_lines`); None: no relay (0: a free port).
     """
@@ -82,6 +83,7 @@ class ServeSettings:
     timeout_s: float = 10.0
     max_body_bytes: int = 32 * 2**20
     database: str = ""
+    database_sha256: str = ""
     line_host: str = "127.0.0.1"
     line_port: int | None = None
 
@@ -325,7 +327,8 @@ def create_app(locator: Locator, settings: ServeSettings | None = None):
         """binpick's version and the database's identity."""
         header = locator.database.header
         return {"binpick": binpick_version(), "database": settings.database, "part": header.get("part"),
-                "templates": len(locator.database), "arrays_sha256": header.get("arrays_sha256"),
+                "templates": len(locator.database), "database_sha256": settings.database_sha256,
+                "mesh_sha256": header.get("mesh_sha256"),
                 "gripper": locator.config.gripper.to_dict() if locator.config.gripper else None}
 
     async def locate(request):
@@ -488,6 +491,7 @@ def serve(db_path, gripper_path, pick_points_path, bin_path, picks, host, port, 
         database_pick_points(database, config.gripper)  # a part the rule finds no pick point on: said now
     locator = Locator(database, config)
     settings = ServeSettings(timeout_s=timeout_s, max_body_bytes=int(max_body_mb * 2**20), database=str(db_path),
+                             database_sha256=hashlib.sha256(Path(db_path).read_bytes()).hexdigest(),
                              line_host=host, line_port=line_port)
     sock = listening_socket(host, port)
     bound = sock.getsockname()

@@ -126,6 +126,7 @@ def test_health_and_version(client):
     assert health.json()["gripper"] == JAWS.to_dict()
     version = client.get("/version").json()
     assert re.fullmatch(r"\d+\.\d+\.\d+.*", version["binpick"]) and version["database"].endswith("bolt.npz")
+    assert re.fullmatch(r"[0-9a-f]{64}", version["database_sha256"])
 
 
 def test_a_scan_by_path_and_by_its_bytes_gives_the_record_of_a_locate_line(client, cell):
