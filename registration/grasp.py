@@ -1,6 +1,6 @@
 """A pick the gripper can make: a pose is not a pick until the gripper reaches the part unhindered.
 
-    posed part ──pick points──▶ tool frames (approach, turn) ──swept gripper vs scan and bin──▶ grasp
+    posed part ──pick points──▶ tool frames (approach, turn) ──swept gripper vs scan, bin──▶ grasp
 
 The gripper (a suction cup or a parallel-jaw gripper, in its tool frame: z is the
 approach, the TCP at the origin) comes down along its approach from above the scene
@@ -31,10 +31,11 @@ Pick points are given in the model frame, or derived from the mesh
 (`default_pick_points`): for a suction cup, the centres of the part's large flat faces
 (every facet of at least `FACE_AREA_FRACTION` of the largest, centre snapped onto the
 face), approach along the inward normal; on the bolt that is the head's top face, its
-bearing face and its six flats. For a parallel gripper on the bolt: across the shank,
-half-way along it, from every `SHANK_STEP_DEG` around the axis, and across the head's
-flats from above its top; on any other mesh: across pairs of opposite flat faces no
-farther apart than the opening, from every `ANTIPODAL_STEP_DEG` around their normal.
+bearing face, its six flats and the shank's end. For a parallel gripper on the bolt:
+across the shank, half-way along it, from every `SHANK_STEP_DEG` around the axis, and
+across the head's flats from above its top; on any other mesh: across pairs of opposite
+flat faces no farther apart than the opening, from every `ANTIPODAL_STEP_DEG` around
+their normal.
 
 Among the pick points and turns that are free, the grasp with the most clearance is
 chosen (the less tilted on a tie).
@@ -60,7 +61,7 @@ from .pose import kuka_abc_deg
 from .verify import edge_heights
 
 EPS = 1e-9
-FACE_AREA_FRACTION = 0.25  # a flat face at least this fraction of the largest one gets a pick point
+FACE_AREA_FRACTION = 0.15  # a flat face at least this fraction of the largest one gets a pick point
 MAX_FACE_POINTS = 12
 SHANK_STEP_DEG = 15.0      # across-the-shank approaches, every this many degrees about the bolt's axis
 ANTIPODAL_DEG = 5.0        # two faces this close to opposite are a pair the jaws can close on

@@ -142,10 +142,14 @@ def test_the_bolts_pick_points_are_its_head_top_and_across_its_shank(bolt):
     assert len(flats) == 6
     for point in flats:
         assert abs(-point.approach[:2] @ point.position[:2] - 6.5) < 1e-6  # 13 mm across flats
+    # the shank's end (for a bolt standing on its head), approached from below the model, down the axis
+    tip_z = bolt.mesh.vertices[:, 2].min()
+    assert any(np.allclose(p.position, [0, 0, tip_z], atol=1e-6) and np.allclose(p.approach, [0, 0, 1])
+               for p in cup_points)
     jaw_points = default_pick_points(bolt.mesh, JAWS, bolt.name)
     shank = [p for p in jaw_points if abs(p.approach[2]) < 1e-9]
     assert len(shank) == 24
-    tip_z, bearing_z = bolt.mesh.vertices[:, 2].min(), top_z - 5.3  # ISO 4017 head of M8: k = 5.3
+    bearing_z = top_z - 5.3  # ISO 4017 head of M8: k = 5.3
     for point in shank:
         np.testing.assert_allclose(point.position, [0, 0, (tip_z + bearing_z) / 2], atol=1e-6)
         assert not point.free_turn and abs(point.x_axis @ point.approach) < 1e-9 and abs(point.x_axis[2]) < 1e-9
@@ -156,7 +160,7 @@ def test_the_bolts_pick_points_are_its_head_top_and_across_its_shank(bolt):
 def test_any_mesh_gets_pick_points_on_its_large_flat_faces():
     box = trimesh.creation.box((30.0, 20.0, 10.0))
     points = default_pick_points(box, CUP)
-    assert len(points) == 6  # every face of a box is at least a quarter of the largest
+    assert len(points) == 6  # every face of this box is at least a third of the largest
     for point in points:
         # the centre of the face, approached along the inward normal
         assert np.isclose(np.abs(point.position).max(), np.abs(point.position) @ np.abs(point.approach))
