@@ -68,6 +68,12 @@ class LocateConfig:
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
+    gripper : registration.grasp.Gripper or None
+        With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
+    pick_points : tuple of registration.grasp.PickPoint or None
+        Where to grip the part, in the model frame; None: derived from the mesh.
+    grasp : registration.grasp.GraspConfig or None
+        The grasp check's settings; None: its defaults.
     """
 
     spikes: SpikeConfig
@@ -84,6 +90,9 @@ class LocateConfig:
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
     floor_percentile: float = 0.5
+    gripper: "Gripper | None" = None
+    pick_points: "tuple[PickPoint, ...] | None" = None
+    grasp: "GraspConfig | None" = None
 
     @classmethod
     def for_database(cls, database: TemplateDatabase, **overrides) -> "LocateConfig":
@@ -220,6 +229,14 @@ class Locator:
                     found, found_accepted = self.refine_and_verify(state, candidate, hypotheses, grouping)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
                     estimate, accepted = found, found_accepted
+            # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
+            if accepted and self.config.gripper is not None:
+                from .grasp import attach_grasp
+                with timer("grasp"):
+                    accepted = attach_grasp(estimate, state.heights,
+                                            self.model.heights(estimate.pose, state.calibration),
+                                            state.calibration, self.config, self.database)
+            # -- end of the grasp
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,

@@ -133,8 +133,11 @@ def draw_pick(ax, pick: PoseEstimate, rank: int, model: PosedModel, calibration:
         handle = draw_outline(ax, rough, calibration, style.ROUGH)
         if handle is not None:
             handles[LABEL_ROUGH] = handle
+    if getattr(pick, "grasp", None) is not None:  # the gripper's footprint and approach at the pick
+        from .grasp import draw_grasp
+
+        draw_grasp(ax, pick.grasp, calibration)
     grasp = pick_grasp(pick)
-    # A gripper's footprint goes here: draw_grasp(ax, grasp, calibration), when the pick has a grasp.
     xy = grasp_point(grasp, pick)
     label, handle = draw_pick_mark(ax, xy, grasp_approach(grasp))
     if best:
