@@ -68,6 +68,12 @@ class LocateConfig:
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
+    gripper : registration.grasp.Gripper or None
+        With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
+    pick_points : tuple of registration.grasp.PickPoint or None
+        Where to grip the part, in the model frame; None: derived from the mesh.
+    grasp : registration.grasp.GraspConfig or None
+        The grasp check's settings; None: its defaults.
     """
 
     spikes: SpikeConfig
@@ -84,6 +90,9 @@ class LocateConfig:
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
     floor_percentile: float = 0.5
+    gripper: "Gripper | None" = None
+    pick_points: "tuple[PickPoint, ...] | None" = None
+    grasp: "GraspConfig | None" = None
 
     @classmethod
     def for_database(cls, database: TemplateDatabase, **overrides) -> "LocateConfig":
@@ -94,8 +103,8 @@ class LocateConfig:
         step = float(database.header.get("sampling", {}).get("step_deg", 5.0))
         config = cls(
             spikes=SpikeConfig(),
-            segment=SegmentConfig.for_part(diameter, database.template_areas,
-                                           calibration),
+            segment=SegmentConfig.for_part(diameter, database.template_areas, calibration,
+                                           thickness_mm=thinnest_extent_mm(database.mesh)),
             rim=RimConfig.for_part(diameter, calibration),
             rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
@@ -162,6 +171,11 @@ class ScanState:
         self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
 
 
+def thinnest_extent_mm(mesh) -> float:
+    """The smallest side of the part's oriented bounding box: how far it stands up from what it lies on, at least."""
+    return float(np.min(mesh.bounding_box_oriented.primitive.extents))
+
+
 def unexplained_share(grouping: np.ndarray, verdict) -> float:
     """Fraction of the segmented pixels `grouping` where the posed model does not agree with the scan."""
     total = int(grouping.sum())
@@ -216,6 +230,14 @@ class Locator:
                     found, found_accepted = self.refine_and_verify(state, candidate, hypotheses, grouping)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
                     estimate, accepted = found, found_accepted
+            # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
+            if accepted and self.config.gripper is not None:
+                from .grasp import attach_grasp
+                with timer("grasp"):
+                    accepted = attach_grasp(estimate, state.heights,
+                                            self.model.heights(estimate.pose, state.calibration),
+                                            state.calibration, self.config, self.database)
+            # -- end of the grasp
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
