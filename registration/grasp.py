@@ -897,27 +897,6 @@ def draw_grasp(ax, grasp: Grasp | None, calibration: Calibration, color: str = "
     ax.text(tcp[0], tcp[1], f"  {grasp.clearance_mm:.1f} mm clear", color=color, fontsize=7, va="bottom")
 
 
-def grasp_outline(grasp: Grasp, calibration: Calibration):
-    """The gripper's footprint and, as a line to the TCP, its approach seen from above, as a
-    `scanner.show.Outline` (pixels) for `save_height_picture`."""
-    from skimage.draw import line, polygon as fill_polygon
-
-    from scanner.show import Outline
-
-    mask = np.zeros(calibration.shape, bool)
-    rows, cols = calibration.shape
-    for points in grasp_outline_xy(grasp):
-        r, c = fill_polygon(points[:, 1] / calibration.y_pitch_mm, points[:, 0] / calibration.x_pitch_mm,
-                            calibration.shape)
-        mask[r, c] = True
-    (x0, y0), (x1, y1) = approach_xy(grasp, calibration), grasp.xyz_mm[:2]
-    r, c = line(int(round(y0 / calibration.y_pitch_mm)), int(round(x0 / calibration.x_pitch_mm)),
-                int(round(y1 / calibration.y_pitch_mm)), int(round(x1 / calibration.x_pitch_mm)))
-    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-    mask[r[inside], c[inside]] = True
-    return Outline(mask, "orange", f"gripper and approach ({grasp.clearance_mm:.1f} mm clear)")
-
-
 # --------------------------------------------------------------------------- JSON helpers
 def _read_json(path, what: str):
     path = Path(path)

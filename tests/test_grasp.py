@@ -335,7 +335,7 @@ def test_the_overlay_draws_the_footprint_and_the_approach(bolt, model, by_the_wa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from registration.grasp import draw_grasp, grasp_outline
+    from registration.grasp import draw_grasp
 
     pose, scene = by_the_wall
     calibration = scene.scan.calibration
@@ -354,6 +354,3 @@ def test_the_overlay_draws_the_footprint_and_the_approach(bolt, model, by_the_wa
     assert arrow.xy == pytest.approx(tuple(grasp.xyz_mm[:2]))
     assert arrow.xyann[0] < grasp.xyz_mm[0]  # it comes in from -x, moving toward +x
     plt.close(fig)
-    outline = grasp_outline(grasp, calibration)
-    rows, cols = np.nonzero(outline.mask)
-    assert abs(cols.mean() * calibration.x_pitch_mm - grasp.xyz_mm[0]) < 1.5 and outline.color == "orange"

@@ -1,0 +1,87 @@
+"""Every zoo part through simulate -> build-db -> locate, and the regressions of parts other than the bolt."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from database.build import DatabaseConfig, build_database
+from registration.locate import Locator, unexplained_share
+from registration.match import match_pick
+from registration.verify import PosedModel, VerifyConfig, verify_pose
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig
+from scanner.pile import Bin
+from scanner.scene import SceneConfig, scan_pile, simulate_piles
+from scanner.zoo import zoo_part
+
+FLOOR_MM = 10.0
+RIGHT_MSSD_MM = 1.0
+SMALL_BIN = Bin((50.0, 50.0), (70.0, 70.0))
+SENSOR = IVC3DConfig(camera_side=-1, triangulation_angle_deg=25.0, noise_sigma_mm=0.06)
+# A coarse database keeps the suite fast; ICP brings the rough pose in from half a step.
+STEP_DEG = {"bolt": 10.0, "nut": 10.0, "dowel": 10.0, "bushing": 10.0, "washer": 10.0,
+            "channel": 15.0, "bracket": 15.0, "plate": 15.0}
+
+
+def lying_flat(part, x=50.0, y=50.0, rotation=None) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = np.eye(3) if rotation is None else rotation
+    lowest = (part.mesh.vertices @ pose[:3, :3].T)[:, 2].min()
+    pose[:3, 3] = (x, y, FLOOR_MM - lowest)
+    return pose
+
+
+@pytest.fixture(scope="module")
+def bracket():
+    return zoo_part("bracket")
+
+
+def test_a_bracket_leg_put_pointing_down_under_it_is_refused_by_the_floor(bracket):
+    # lying on its long leg, the short leg up: the scan cannot see under the long leg, where the
+    # short leg would be if the bracket were turned over about the long leg's axis
+    truth = lying_flat(bracket)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(1), name="bracket")
+    heights, calibration = scene.scan.heights, scene.scan.calibration
+    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
+    flipped = truth.copy()   # turned over about the long leg's axis, through the same origin
+    flipped[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    good = verify_pose(heights, model, truth, calibration, config, None, floor_mm=FLOOR_MM)
+    bad = verify_pose(heights, model, flipped, calibration, config, None, floor_mm=FLOOR_MM)
+    assert good.accepted and good.sunk_mm == 0.0
+    assert bad.sunk_mm > 10.0 and not bad.accepted
+    assert not verify_pose(heights, model, flipped, calibration, config, None).sunk_mm   # no floor, no refusal
+
+
+def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bracket):
+    truth = lying_flat(bracket)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(2), name="bracket")
+    heights, calibration = scene.scan.heights, scene.scan.calibration
+    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
+    from scipy import ndimage
+
+    footprint = np.isfinite(model.heights(truth, calibration))
+    segment = ndimage.binary_erosion(footprint, iterations=config.edge_px) & np.isfinite(heights)
+    shifted = truth.copy()
+    shifted[0, 3] += 6.0
+    good = unexplained_share(segment, verify_pose(heights, model, truth, calibration, config))
+    bad = unexplained_share(segment, verify_pose(heights, model, shifted, calibration, config))
+    assert good < 0.1 and bad > good + 0.2
+
+
+@pytest.mark.parametrize("name", list(STEP_DEG))
+def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
+    part = zoo_part(name)
+    calibration = Calibration()
+    config = SceneConfig(parts=4, bin=SMALL_BIN, sensor=SENSOR, calibration=calibration)
+    database = build_database(part.mesh, calibration, DatabaseConfig(step_deg=STEP_DEG[name]), part_name=name)
+    locator = Locator(database)
+    right = 0
+    for scene in simulate_piles(2, seed=300, config=config, part=part):
+        picks = locator.locate(scene.scan).picks
+        assert picks, f"{name}/{scene.name}: no pick"
+        match = match_pick(picks[0].pose, picks[0].rough_pose, scene.truth, database.mesh_vertices,
+                           database.mesh_symmetry)
+        right += match.free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
+    assert right == 2
