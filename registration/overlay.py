@@ -133,9 +133,9 @@ def draw_pick(ax, pick: PoseEstimate, rank: int, model: PosedModel, calibration:
         handle = draw_outline(ax, rough, calibration, style.ROUGH)
         if handle is not None:
             handles[LABEL_ROUGH] = handle
-    if getattr(pick, "grasp", None) is not None:  # the gripper's footprint and approach at the pick
-        from .grasp import draw_grasp
+    from .grasp import Grasp, draw_grasp
 
+    if isinstance(getattr(pick, "grasp", None), Grasp):  # the gripper's footprint and approach at the pick
         draw_grasp(ax, pick.grasp, calibration)
     grasp = pick_grasp(pick)
     xy = grasp_point(grasp, pick)

@@ -16,8 +16,9 @@ Around the footprint, a scan that carries on at the model's own height means the
 outline is not a part's edge (a flat template laid on the floor or on a rim).
 
 The confidence of a pick is the fraction of the judged pixels that agree; a
-hypothesis below `min_confidence`, covered by more than `max_covered`, or whose
-outline the scan carries on over more than `max_continued`, is not returned as a pick.
+hypothesis below `min_confidence`, covered by more than `max_covered`, seen through
+over more than `max_violated`, reaching below the floor, or whose outline the scan
+carries on over more than `max_continued`, is not returned as a pick.
 """
 
 from __future__ import annotations
@@ -73,6 +74,11 @@ class VerifyConfig:
     overhang_px : int
         A surface higher than the part just outside its outline may reach this far in
         over it unseen: missing footprint pixels there count as shadowed.
+    max_violated : float
+        Most fraction of the judged pixels where the scan may lie below the model (the
+        scanner saw through where the model claims to be). On the 175 development piles
+        of the bolt every right pick was below 1.7 %; a channel turned upside down, its
+        walls where the scan shows its floor, was 12.6 %.
     floor_tolerance_mm : float
         No part reaches deeper than this below the floor (the lowest surface the scan
         shows, or the bin's floor): a pose that does (a bracket's leg put pointing down
@@ -93,6 +99,7 @@ class VerifyConfig:
     min_ring_measured: float = 0.2
     overhang_px: int = 4
     floor_tolerance_mm: float = 1.0
+    max_violated: float = 0.05
 
 
 @dataclass
@@ -236,7 +243,7 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     sunk = max(0.0, floor_mm - model.lowest_mm(pose)) if floor_mm is not None else 0.0
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
                 and measured_fraction >= config.min_measured and continued <= config.max_continued
-                and sunk <= config.floor_tolerance_mm)
+                and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint,
                    model_heights, accepted, shadowed / max(int(judged.sum()), 1), sunk, agreeing)
 
