@@ -82,6 +82,7 @@ def save_montage(db: TemplateDatabase, path: str | Path, count: int = 64) -> Pat
     ax.set_title(f"{db.header.get('part', 'part')}: {len(indices)} of {len(db)} templates "
                  f"({sampling.get('kind')}, {sampling.get('step_deg')} deg), "
                  f"{h} x {w} px at {db.calibration.x_pitch_mm:g} x {db.calibration.y_pitch_mm:g} mm\n"
+                 f"symmetry {db.symmetry.describe()}: {_wrapped(db.header.get('symmetry_reason', 'given'))}\n"
                  "index in bold, ZXZ Euler angles [deg] below", fontsize=style.TITLE_SIZE, loc="left")
     ax.set_xticks([])
     ax.set_yticks([])
@@ -89,3 +90,10 @@ def save_montage(db: TemplateDatabase, path: str | Path, count: int = 64) -> Pat
     bar.set_label("height above the part's lowest point [mm]", fontsize=style.FONT_SIZE)
     bar.ax.tick_params(labelsize=style.FONT_SIZE)
     return save_figure(fig, path)
+
+
+def _wrapped(text: str, width: int = 110) -> str:
+    """A long reason folded onto lines of `width` characters for a title."""
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width))
