@@ -10,12 +10,21 @@ of a bolt standing on its head lets ICP slide sideways by centimetres. After ICP
 normals of the final correspondences show along which directions the visible
 surface observes a translation; the origin moves only along those, keeps the rough
 pose's position along the others, and may not move or turn beyond a bound at all.
+
+ICP runs on one thread (`one_open3d_thread`): Open3D parallelizes with oneAPI TBB, whose
+reductions (the normal equations summed over the correspondences) add in an order that
+changes from call to call, and on a surface that observes a direction only weakly (a
+standing bolt's flat top) those last-bit differences grew to millimetres and flipped
+picks between runs. One thread sums in one order: the same scan gives the same pose.
+OMP_NUM_THREADS does not reach TBB; `open3d.utility.set_max_threads` does.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 import trimesh
@@ -145,17 +154,35 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
         target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
         target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
         kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
-        result = reg.registration_icp(
-            source, target, distance, estimate,
-            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
-            reg.ICPConvergenceCriteria(relative_fitness=config.converged, relative_rmse=config.converged,
-                                       max_iteration=config.iterations))
+        with one_open3d_thread():
+            result = reg.registration_icp(
+                source, target, distance, estimate,
+                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
+                reg.ICPConvergenceCriteria(relative_fitness=config.converged, relative_rmse=config.converged,
+                                           max_iteration=config.iterations))
         estimate = np.asarray(result.transformation)
     pose = np.linalg.inv(estimate)
     matched = np.asarray(result.correspondence_set)
     normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
     guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
     return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), weak.shape[1], clamped, weak)
+
+
+@contextmanager
+def one_open3d_thread() -> Iterator[None]:
+    """Run the block with Open3D limited to one thread, then give back the limit it had.
+
+    Open3D's TBB reductions are not deterministic on several threads (see the module's
+    description); the limit is process-wide, so it is held only while ICP runs.
+    """
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
