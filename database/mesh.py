@@ -3,6 +3,12 @@
 Units are millimetres. A file that is empty, not a mesh, or has non-finite vertices
 is refused; a mesh that is not watertight, or whose size is implausible for
 millimetres, loads with a warning. `scale` converts other units (1000 for metres).
+
+A mesh whose origin lies far outside the part (a part modelled 1 m off its origin,
+`MAX_ORIGIN_OFFSET`) is refused with a message: templates are rendered around the
+model's origin, so they would span the whole offset (tens of GiB), and poses are
+given for that origin. Re-centring would silently move the frame the poses are in;
+the message says how far, and to move the origin onto the part.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ log = logging.getLogger(__name__)
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
 # A part a robot picks out of a bin measures between these, in mm.
 PLAUSIBLE_SIZE_MM = (2.0, 1000.0)
+# The origin may lie outside the part's bounding box by at most this many of the part's diameters.
+MAX_ORIGIN_OFFSET = 1.0
 
 
 class MeshError(ValueError):
@@ -64,8 +72,21 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> trimesh.Trimesh:
     if not np.isfinite(vertices).all():
         raise MeshError(f"{path}: the mesh has non-finite vertex coordinates")
     mesh = trimesh.Trimesh(vertices * scale, np.asarray(loaded.faces), process=True)
+    check_origin(mesh, str(path))
     check_mesh(mesh, str(path))
     return mesh
+
+
+def check_origin(mesh: trimesh.Trimesh, source: str = "mesh") -> None:
+    """Raise `MeshError` if the model's origin lies farther outside its bounding box than `MAX_ORIGIN_OFFSET` diameters."""
+    low, high = mesh.bounds
+    diameter = float(np.linalg.norm(high - low))
+    outside = float(np.linalg.norm(np.maximum(low, 0.0) + np.maximum(-high, 0.0)))  # origin to the box
+    if diameter > 0 and outside > MAX_ORIGIN_OFFSET * diameter:
+        centre = np.round((low + high) / 2, 3).tolist()
+        raise MeshError(f"{source}: the model's origin lies {outside:.4g} mm from the part, which measures "
+                        f"{diameter:.4g} mm across (its centre is at {centre} mm); templates and poses are "
+                        "about the origin: move the origin onto the part in the CAD model")
 
 
 def check_mesh(mesh: trimesh.Trimesh, source: str = "mesh") -> list[str]:

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from scanner.files import atomic_output
+
 from .store import TemplateDatabase
 
 TILE_GAP_PX = 2
@@ -71,7 +73,9 @@ def save_montage(db: TemplateDatabase, path: str | Path, count: int = 64) -> Pat
     ax.axis("off")
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, facecolor="black")
-    plt.close(fig)
+    try:
+        with atomic_output(path, "wb") as handle:  # a temporary renamed into place (scanner.files)
+            fig.savefig(handle, format="png", facecolor="black")
+    finally:
+        plt.close(fig)
     return path

@@ -1,35 +1,55 @@
 """Batches of scans: one JSON line per scan, written as each finishes (DESIGN.md, "Results on disk").
 
 A scan that cannot be read or used gets a line with ``status: error`` and a message
-naming the file and the problem; the batch goes on. An interrupted batch keeps every
-line it finished.
+naming the file and the cause; the batch goes on. That holds for every failure of one
+scan: a file that cannot even be looked at (a name too long, a folder that cannot be
+listed), a reader's refusal, running out of memory, an operating-system error, or a
+library's own exception (wrapped with the file's name). A side output that fails (an
+overlay) adds a ``warnings`` list to the scan's record and never replaces it.
+
+How the results file is written (`scanner.files.JsonLinesWriter`): lines are appended
+to the file itself, each record in one write, in input order, so that the finished
+scans are on disk while the batch runs and after it is killed. A write that fails
+(disk full, an I/O error) is cut back to the last whole line and ends the batch with
+an `OutputError` naming the file: every record before it is intact. The run holds an
+exclusive lock on the file; a second run writing the same file is refused before it
+empties it. `read_results` skips, and reports, a last line without its newline.
+
+Each record names the bytes it was made from (``scan_sha256``, ``scan_bytes``), so that
+an evaluation against the ground truth of another scene of the same name is refused.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
+import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from database.store import DatabaseError
-from scanner.calibration import Calibration, CalibrationError
-from scanner.io import IMAGE_SUFFIXES, SCAN_SUFFIXES, read_scan
-from scanner.scan import ScanError
+from scanner.calibration import Calibration
+from scanner.files import JsonLinesWriter, read_json_lines, refuse_inputs_as_outputs
+from scanner.io import IMAGE_SUFFIXES, SCAN_SUFFIXES, calibration_path, read_scan
 
 from .locate import LocateResult, Locator
 
+log = logging.getLogger(__name__)
+
 # Files in a scan folder that are not scans: pictures binpick writes, ground truth, calibrations.
 NOT_SCANS = (".view.png", ".overlay.png", ".montage.png")
+# Read a scan file this many bytes at a time for its digest.
+DIGEST_CHUNK = 1 << 20
 
 
 @dataclass
 class BatchSummary:
-    """Counts of a batch: scans ``ok`` (with a pick), ``no_candidate`` and ``error``."""
+    """Counts of a batch: scans ``ok`` (with a pick), ``no_candidate`` and ``error``; records with warnings."""
 
     ok: int = 0
     no_candidate: int = 0
     error: int = 0
+    warned: int = 0
 
     @property
     def total(self) -> int:
@@ -37,13 +57,19 @@ class BatchSummary:
 
 
 def scan_paths(inputs: Iterable[str | Path]) -> list[Path]:
-    """The scan files named, and those inside the folders named (sorted); pictures binpick wrote are skipped."""
+    """The scan files named, and those inside the folders named (sorted); pictures binpick wrote are skipped.
+
+    Never raises: a name that cannot be looked at, or a folder that cannot be listed,
+    is returned as it is, and reading it becomes that scan's error record.
+    """
     paths: list[Path] = []
     for item in map(Path, inputs):
-        if item.is_dir():
-            found = sorted(p for p in item.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and _is_scan(p))
-            paths.extend(found)
-        else:
+        try:
+            if not item.is_dir():
+                paths.append(item)
+                continue
+            paths.extend(sorted(p for p in item.iterdir() if _is_scan(p)))
+        except OSError:
             paths.append(item)
     return paths
 
@@ -54,6 +80,24 @@ def _is_scan(path: Path) -> bool:
         return False
     # a folder of scans holds their calibration JSONs too; .json is not a scan suffix anyway
     return path.suffix.lower() in SCAN_SUFFIXES
+
+
+def scan_inputs(paths: Iterable[Path]) -> list[Path]:
+    """Every file a batch reads for `paths`: the scans and the calibrations beside them."""
+    files = []
+    for path in paths:
+        files += [path, calibration_path(path)]
+    return files
+
+
+def scan_identity(path: str | Path) -> dict:
+    """``scan_sha256`` and ``scan_bytes`` of a scan file: what evaluation compares with the ground truth's."""
+    digest, size = hashlib.sha256(), 0
+    with open(path, "rb") as handle:
+        while chunk := handle.read(DIGEST_CHUNK):
+            digest.update(chunk)
+            size += len(chunk)
+    return {"scan_sha256": digest.hexdigest(), "scan_bytes": size}
 
 
 def result_record(scan_name: str, result: LocateResult | None, error: str | None = None) -> dict:
@@ -69,56 +113,90 @@ def result_record(scan_name: str, result: LocateResult | None, error: str | None
     }
 
 
+def failure_message(path: str | Path, exc: BaseException) -> str:
+    """One line naming the scan and the cause, whatever raised it.
+
+    Messages of binpick's readers already start with the file; a library's own
+    (``Eigenvalues did not converge``) gets the file and the exception's kind.
+    """
+    text = " ".join(str(exc).split())
+    if isinstance(exc, MemoryError):
+        return f"{path}: out of memory while locating ({text or 'MemoryError'})"
+    if str(path) in text:
+        return text
+    if isinstance(exc, OSError) and exc.strerror:
+        target = f" {exc.filename}" if exc.filename else ""
+        return f"{path}: cannot read{target} ({exc.strerror})"
+    return f"{path}: locating failed: {text or type(exc).__name__} ({type(exc).__name__})"
+
+
+def locate_one(path: Path, locator: Locator, calibration: Calibration | None = None,
+               overlay_dir: str | Path | None = None) -> dict:
+    """The record of one scan; never raises for anything wrong with the scan (see the module's description)."""
+    from .overlay import save_overlay
+
+    identity = {}
+    try:
+        scan = read_scan(path, calibration)
+        identity = scan_identity(path)
+        result = locator.locate(scan)
+    except Exception as exc:  # noqa: BLE001 -- one bad scan never stops a batch; MemoryError is an Exception
+        log.debug("%s failed", path, exc_info=True)
+        return {**result_record(str(path), None, failure_message(path, exc)), **identity}
+    record = {**result_record(str(path), result), **identity}
+    if overlay_dir is not None:
+        picture = Path(overlay_dir) / f"{path.stem}.overlay.png"
+        try:
+            refuse_inputs_as_outputs([picture], [path, calibration_path(path)])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                save_overlay(scan, result, locator, picture)
+        except Exception as exc:  # noqa: BLE001 -- a side output never changes the record
+            record["warnings"] = [f"overlay not written: {' '.join(str(exc).split()) or type(exc).__name__}"]
+    return record
+
+
 def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibration: Calibration | None = None,
                  overlay_dir: str | Path | None = None, progress=None) -> BatchSummary:
-    """Locate parts in every scan of `paths`, appending one JSON line per scan to `out`.
+    """Locate parts in every scan of `paths`, writing one JSON line per scan to `out` as it finishes.
 
     Parameters
     ----------
     paths : list of Path
     locator : Locator
     out : str or Path
-        The ``.jsonl`` file (created or overwritten).
+        The ``.jsonl`` file (created or emptied; see the module's description).
     calibration : Calibration, optional
         One calibration for all scans; by default each scan's own JSON beside it.
     overlay_dir : str or Path, optional
         Where to write a picture of each scan's result (``NAME.overlay.png``).
     progress : callable, optional
         Called with each finished record (a progress bar's update).
-    """
-    from .overlay import save_overlay
 
+    Raises
+    ------
+    scanner.files.OutputError
+        `out` cannot be written, or another run is writing it; the records before are intact.
+    """
     summary = BatchSummary()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w") as handle:
+    with JsonLinesWriter(out) as writer:
         for path in paths:
-            try:
-                scan = read_scan(path, calibration)
-                result = locator.locate(scan)
-                record = result_record(str(path), result)
-                if overlay_dir is not None:
-                    save_overlay(scan, result, locator, Path(overlay_dir) / f"{path.stem}.overlay.png")
-            except (ScanError, CalibrationError, DatabaseError, OSError, ValueError) as exc:
-                record = result_record(str(path), None, " ".join(str(exc).split()))
+            record = locate_one(Path(path), locator, calibration, overlay_dir)
+            writer.write(record)
             setattr(summary, record["status"], getattr(summary, record["status"]) + 1)
-            handle.write(json.dumps(record) + "\n")
-            handle.flush()
+            summary.warned += bool(record.get("warnings"))
             if progress is not None:
                 progress(record)
     return summary
 
 
 def read_results(path: str | Path) -> list[dict]:
-    """The records of a results ``.jsonl`` file."""
-    records = []
-    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
-        if line.strip():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}: line {number} is not JSON ({exc})") from None
+    """The records of a results ``.jsonl`` file; a cut-off last line is skipped with a logged warning."""
+    records, warning = read_json_lines(path)
+    if warning:
+        log.warning(warning)
     return records
 
 
-__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "locate_batch", "read_results", "result_record", "scan_paths"]
+__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "failure_message", "locate_batch", "locate_one", "read_results",
+           "result_record", "scan_identity", "scan_inputs", "scan_paths"]

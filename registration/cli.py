@@ -13,7 +13,10 @@ from pathlib import Path
 import click
 
 from scanner.calibration import Calibration, CalibrationError
+from scanner.files import OutputError, refuse_inputs_as_outputs
 from scanner.scan import ScanError
+
+from .options import ANGLE_DEG, FRACTION, NON_NEGATIVE, POSITIVE, ROI_MM, SEED, STEP_DEG, InputFile
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILURES = 1
@@ -25,7 +28,7 @@ class UserError(Exception):
 
 # Errors that mean bad input, not a bug: shown as one line, exit status 2.
 USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ScanError, CalibrationError, FileNotFoundError,
-                                                 IsADirectoryError, PermissionError, ValueError)
+                                                 IsADirectoryError, PermissionError, ValueError, OutputError)
 
 
 class BinpickGroup(click.Group):
@@ -82,23 +85,29 @@ def main(verbose: bool) -> None:
 @click.option("--parts", default=15, show_default=True, type=click.IntRange(min=0), help="Parts per pile.")
 @click.option("--standing", default=0, show_default=True, type=click.IntRange(min=0),
               help="Of those, parts first stood upright on the floor.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the first pile.")
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Seed of the first pile.")
 @click.option("--sequence", is_flag=True,
               help="Thesis Test 1: one pile, emptied part by part (remove the topmost, settle, rescan).")
 @click.option("--bin-walls", is_flag=True, help="Show the bin's walls in the scan (a rim higher than the parts).")
-@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=float,
+@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=ANGLE_DEG,
               help="Triangulation angle of the camera in degrees.")
 @click.option("--camera-side", type=click.Choice(["+y", "-y"]), default="+y", show_default=True,
               help="Side of the laser sheet the camera sits on.")
-@click.option("--noise", "noise_mm", default=0.05, show_default=True, type=click.FloatRange(min=0),
+@click.option("--noise", "noise_mm", default=0.05, show_default=True, type=NON_NEGATIVE,
               help="Range noise sigma in mm.")
-@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+@click.option("--calibration", "calibration_path", type=InputFile("calibration file"),
               help="Calibration JSON of the virtual scanner (default: the thesis's).")
-@click.option("--model", type=click.Path(dir_okay=False),
+@click.option("--model", type=InputFile("model file"),
               help="STL (or OBJ/PLY) of the part, in mm (default: the bundled M8x16 bolt).")
+@click.option("--force", is_flag=True,
+              help="Write into a folder that holds scans already (those of the same names are replaced).")
 def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_deg, camera_side, noise_mm,
-             calibration_path, model):
-    """Simulate settled piles, scan them with the virtual IVC-3D and write scans with ground truth."""
+             calibration_path, model, force):
+    """Simulate settled piles, scan them with the virtual IVC-3D and write scans with ground truth.
+
+    A folder that holds scans already is refused without --force: the new scans would
+    replace some of the old ones (names count from 0 whatever the seed) and leave others.
+    """
     from tqdm import tqdm
 
     from scanner.ivc3d import IVC3DConfig
@@ -106,6 +115,10 @@ def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_d
 
     if standing > parts:
         raise UserError(f"--standing {standing} is more than --parts {parts}")
+    _refuse_earlier_scans(Path(out_dir), force)
+    planned = [Path(out_dir) / f"{prefix}{i:04d}{suffix}" for prefix in ("pile", "seq")
+               for i in range(max(count, parts)) for suffix in (".png", ".json", ".gt.json")]
+    refuse_inputs_as_outputs(planned, [calibration_path, model])
     part = _load_part(model)
     calibration = load_calibration(calibration_path) or Calibration()
     sensor = IVC3DConfig(triangulation_angle_deg=angle_deg, camera_side=1 if camera_side == "+y" else -1,
@@ -124,22 +137,24 @@ def simulate(out_dir, count, parts, standing, seed, sequence, bin_walls, angle_d
 @main.command()
 @click.argument("scan_path", metavar="SCAN", type=click.Path(dir_okay=False))
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="PNG to write (default: SCAN.view.png).")
-@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+@click.option("--calibration", "calibration_path", type=InputFile("calibration file"),
               help="Calibration JSON (default: the one beside SCAN).")
-@click.option("--gt", "gt_path", type=click.Path(dir_okay=False),
+@click.option("--gt", "gt_path", type=InputFile("ground-truth file"),
               help="Ground truth JSON to outline (default: SCAN.gt.json where it exists).")
 @click.option("--no-gt", is_flag=True, help="Do not outline the ground truth even where it exists.")
-@click.option("--model", type=click.Path(dir_okay=False),
+@click.option("--model", type=InputFile("model file"),
               help="Mesh of the part, for the outlines of a part other than a generated bolt.")
 def show(scan_path, out, calibration_path, gt_path, no_gt, model):
     """Write a false-colour picture of a scan, with missing data and ground-truth outlines."""
+    from scanner.io import calibration_path as beside
     from scanner.io import read_scan
     from scanner.scene import GROUND_TRUTH_SUFFIX, load_ground_truth
     from scanner.show import save_height_picture
 
-    scan = read_scan(scan_path, calibration_path)
     out = Path(out) if out else Path(scan_path).with_suffix(".view.png")
     gt = Path(gt_path) if gt_path else Path(scan_path).with_suffix("").with_suffix(GROUND_TRUTH_SUFFIX)
+    refuse_inputs_as_outputs([out], [scan_path, calibration_path, beside(scan_path), gt, model])
+    scan = read_scan(scan_path, calibration_path)
     outlines = []
     if not no_gt and (gt_path or gt.exists()):
         truth = load_ground_truth(gt)
@@ -150,23 +165,22 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
 
 # --------------------------------------------------------------------------- database
 @main.command("build-db")
-@click.argument("model", required=False, type=click.Path(dir_okay=False))
+@click.argument("model", required=False, type=InputFile("model file"))
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Database file to write (.npz).")
-@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+@click.option("--calibration", "calibration_path", type=InputFile("calibration file"),
               help="The scanner's calibration JSON: sets the templates' pixel pitch (default: the thesis's).")
-@click.option("--step", "step_deg", default=5.0, show_default=True,
-              type=click.FloatRange(min=0, max=90, min_open=True),
+@click.option("--step", "step_deg", default=5.0, show_default=True, type=STEP_DEG,
               help="Angular step in degrees (10: about the thesis's 690 templates, 5: its 2600).")
 @click.option("--sampling", type=click.Choice(["auto", "grid", "so3"]), default="auto", show_default=True,
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
 @click.option("--symmetry", default="auto", show_default=True,
               help="auto (detect from the mesh), none, axial (continuous), or n for n-fold.")
 @click.option("--axis", default="0,0,1", show_default=True, help="Symmetry axis in the model frame, for --symmetry.")
-@click.option("--scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+@click.option("--scale", default=1.0, show_default=True, type=POSITIVE,
               help="Factor from the model's units to mm (1000 for metres).")
 @click.option("--occlusion/--no-occlusion", default=False, show_default=True,
               help="Render what the scanner's camera sees, with its self-occlusion under the triangulation angle.")
-@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=float,
+@click.option("--angle", "angle_deg", default=30.0, show_default=True, type=ANGLE_DEG,
               help="Triangulation angle, for --occlusion.")
 @click.option("--camera-side", type=click.Choice(["+y", "-y"]), default="+y", show_default=True,
               help="Camera side, for --occlusion.")
@@ -178,6 +192,7 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
     from database.build import DatabaseConfig, build_database
     from scanner.shadows import Camera
 
+    refuse_inputs_as_outputs([out], [model, calibration_path])
     mesh, name, declared = _load_model(model, scale)
     config = DatabaseConfig(
         step_deg=step_deg, sampling=sampling,
@@ -196,7 +211,7 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
 
 
 @main.command("show-db")
-@click.argument("db_path", metavar="DB", type=click.Path(dir_okay=False))
+@click.argument("db_path", metavar="DB", type=InputFile("database file"))
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="PNG to write (default: DB.montage.png).")
 @click.option("--count", default=64, show_default=True, type=click.IntRange(min=1),
               help="Templates to show, spread over the database.")
@@ -205,8 +220,9 @@ def show_db(db_path, out, count):
     from database.montage import save_montage
     from database.store import TemplateDatabase
 
-    db = TemplateDatabase.load(db_path)
     out = Path(out) if out else Path(db_path).with_suffix(".montage.png")
+    refuse_inputs_as_outputs([out], [db_path])
+    db = TemplateDatabase.load(db_path)
     save_montage(db, out, count)
     click.echo(f"wrote {out}")
 
@@ -232,7 +248,7 @@ def _parse_symmetry(text: str, axis_text: str, declared):
         axis = np.array([float(a) for a in axis_text.split(",")])
     except ValueError:
         raise UserError(f"--axis must be three numbers like 0,0,1, got {axis_text!r}") from None
-    if axis.shape != (3,) or not np.linalg.norm(axis) > 0:
+    if axis.shape != (3,) or not np.isfinite(axis).all() or not np.linalg.norm(axis) > 0:
         raise UserError(f"--axis must be three numbers, not all zero, like 0,0,1, got {axis_text!r}")
     axis = axis / np.linalg.norm(axis)
     text = text.strip().lower()
@@ -250,8 +266,8 @@ def _parse_symmetry(text: str, axis_text: str, declared):
 # --------------------------------------------------------------------------- registration
 @main.command()
 @click.argument("scans", nargs=-1, required=True, type=click.Path())
-@click.option("--db", "db_path", required=True, type=click.Path(dir_okay=False), help="Database built by build-db.")
-@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+@click.option("--db", "db_path", required=True, type=InputFile("database file"), help="Database built by build-db.")
+@click.option("--calibration", "calibration_path", type=InputFile("calibration file"),
               help="One calibration JSON for all scans (default: NAME.json beside each scan).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False),
               help="Results, one JSON line per scan (written as each scan finishes).")
@@ -259,8 +275,9 @@ def _parse_symmetry(text: str, axis_text: str, declared):
               help="Folder for a picture of each scan's segmentation and posed model.")
 @click.option("--picks", default=1, show_default=True, type=click.IntRange(min=1),
               help="Picks to return per scan at most (more costs time).")
-@click.option("--roi", default=None, help="Region of interest x0,y0,x1,y1 in mm (default: the whole scan).")
-@click.option("--camera-angle", type=click.FloatRange(min=0, max=90, min_open=True, max_open=True),
+@click.option("--roi", default=None, type=ROI_MM,
+              help="Region of interest x0,y0,x1,y1 in mm (default: the whole scan).")
+@click.option("--camera-angle", type=ANGLE_DEG,
               help="Triangulation angle in degrees (default: read off each scan's shadows).")
 @click.option("--camera-side", type=click.Choice(["+y", "-y"]), help="Camera side, with --camera-angle.")
 def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camera_angle, camera_side):
@@ -273,14 +290,17 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
     from tqdm import tqdm
 
     from database.store import TemplateDatabase
-    from registration.batch import locate_batch, scan_paths
+    from registration.batch import locate_batch, scan_inputs, scan_paths
     from registration.locate import LocateConfig, Locator
     from scanner.shadows import Camera
 
-    database = TemplateDatabase.load(db_path)
     paths = scan_paths(scans)
     if not paths:
         raise UserError(f"no scans found in {' '.join(scans)}")
+    inputs = [*scan_inputs(paths), db_path, calibration_path]
+    overlays = [Path(overlay_dir) / f"{p.stem}.overlay.png" for p in paths] if overlay_dir else []
+    refuse_inputs_as_outputs([out, *overlays], inputs)
+    database = TemplateDatabase.load(db_path)
     config = replace(LocateConfig.for_database(database), max_picks=picks, roi_mm=_parse_roi(roi))
     if camera_angle is not None or camera_side is not None:
         if camera_angle is None or camera_side is None:
@@ -301,7 +321,7 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
 @main.command()
 @click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), default="demo-output", show_default=True,
               help="Folder for the demo's scan, ground truth, overlay and result.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the simulated pile.")
+@click.option("--seed", default=0, show_default=True, type=SEED, help="Seed of the simulated pile.")
 def demo(out_dir, seed):
     """The main job on embedded defaults: simulate 15 bolts, build (or reuse) the database, locate the pick."""
     from tqdm import tqdm
@@ -324,12 +344,12 @@ def demo(out_dir, seed):
 
 
 @main.command()
-@click.argument("results", type=click.Path(dir_okay=False))
+@click.argument("results", type=InputFile("results file"))
 @click.option("--gt", "gt_dir", required=True, type=click.Path(file_okay=False),
               help="Folder with the scenes' ground truth (NAME.gt.json).")
 @click.option("--summary", "summary_path", type=click.Path(dir_okay=False),
               help="JSON summary to write (default: RESULTS with .summary.json).")
-@click.option("--confident", default=0.8, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--confident", default=0.8, show_default=True, type=FRACTION,
               help="A pick at least this confident that is wrong counts as a false pick.")
 @click.option("--quiet", is_flag=True, help="Print the summary table only, not every scan.")
 def evaluate(results, gt_dir, summary_path, confident, quiet):
@@ -337,19 +357,21 @@ def evaluate(results, gt_dir, summary_path, confident, quiet):
     from registration.evaluate import evaluate as run_evaluation
     from registration.evaluate import format_table, write_summary
 
+    out = Path(summary_path) if summary_path else Path(results).with_suffix(".summary.json")
+    gt_files = sorted(Path(gt_dir).glob("*.gt.json")) if Path(gt_dir).is_dir() else []
+    refuse_inputs_as_outputs([out], [results, *gt_files])
     report = run_evaluation(results, gt_dir, confident=confident)
     table = format_table(report)
     if quiet:
         table = table[table.rfind("\n\n") + 2:] if "\n\n" in table else table
     click.echo(table)
-    out = Path(summary_path) if summary_path else Path(results).with_suffix(".summary.json")
     write_summary(report, out)
     click.echo(f"wrote {out}")
 
 
-def _parse_roi(text: str | None):
-    if text is None:
-        return None
+def _parse_roi(text: str | tuple | None):
+    if text is None or isinstance(text, tuple):  # parsed and checked by ROI_MM already
+        return text
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -357,6 +379,20 @@ def _parse_roi(text: str | None):
     if len(values) != 4 or not (values[0] < values[2] and values[1] < values[3]):
         raise UserError(f"--roi must be x0,y0,x1,y1 in mm with x0 < x1 and y0 < y1, got {text!r}")
     return values
+
+
+def _refuse_earlier_scans(folder: Path, force: bool) -> None:
+    """Refuse to simulate into a folder that holds scans or ground truth already, unless forced."""
+    from scanner.io import SCAN_SUFFIXES
+
+    if force or not folder.is_dir():
+        return
+    earlier = sorted(p.name for p in folder.iterdir()
+                     if p.name.endswith(".gt.json") or (p.suffix.lower() in SCAN_SUFFIXES and ".view." not in p.name))
+    if earlier:
+        shown = ", ".join(earlier[:3]) + (", ..." if len(earlier) > 3 else "")
+        raise UserError(f"{folder}: holds {len(earlier)} scan file(s) already ({shown}); new scans would replace "
+                        "some and leave others: choose an empty folder, or pass --force")
 
 
 def _truth_outlines(truth: dict, calibration: Calibration, model: str | None):

@@ -1,5 +1,8 @@
 """The main job on embedded defaults: simulate a pile of bundled bolts, build (or reuse) the database,
-locate the best pick and measure it against the ground truth."""
+locate the best pick and measure it against the ground truth.
+
+Every file the demo writes (scan, calibration, ground truth, overlay, result) goes through
+a temporary file renamed into place (`scanner.files`)."""
 
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ import numpy as np
 
 from database.build import DatabaseConfig
 from database.cache import cached_database
+from scanner.files import write_text_atomic
 from scanner.parts import bundled_bolt
 from scanner.scene import SceneConfig, simulate_piles
 
@@ -81,8 +85,8 @@ def run_demo(out_dir: str | Path = "demo-output", seed: int = 0, step_deg: float
     overlay = save_overlay(scene.scan, result, locator, out / "demo.overlay.png")
     results = out / "demo.results.json"
     pick = result.picks[0].to_dict() if result.picks else None
-    results.write_text(json.dumps({"scan": str(scan_path), "picks": [p.to_dict() for p in result.picks],
-                                   "timing_ms": result.timing_ms}, indent=1) + "\n")
+    write_text_atomic(results, json.dumps({"scan": str(scan_path), "picks": [p.to_dict() for p in result.picks],
+                                           "timing_ms": result.timing_ms}, indent=1) + "\n")
     errors = instance = pickable = None
     if result.picks:
         match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, database.mesh_vertices,

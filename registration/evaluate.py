@@ -13,6 +13,12 @@ ranks, the one a robot would take:
 A **false pick** is a pick the system was confident in (confidence at or above
 `CONFIDENT`) that is not correct at the loosest threshold (the first one: ADD-S below
 10 % of the part's diameter) -- the failure a robot cannot recover from.
+
+A results record and a ground truth are matched by the scan's file name, and then by
+the scan's bytes: where both record them (``scan_sha256``, written by ``binpick locate``
+and by the simulator since they have it), a record made from another scan than the
+ground truth's scene (another scene of the same name) is refused, never scored.
+Files without the field (older ones) are still read, without that check.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
+from scanner.files import write_text_atomic
 from scanner.parts import Symmetry, part_from_name
 from scanner.scene import GROUND_TRUTH_SUFFIX, load_ground_truth
 
@@ -227,6 +234,7 @@ def evaluate(results: list[dict] | str | Path, gt_dir: str | Path,
             rows.append(_evaluate_record(record, scan, {}, np.zeros((0, 3)), Symmetry(), thresholds, confident))
             continue
         truth = _ground_truth(gt_dir, scan)
+        _check_same_scan(record, truth, scan, gt_dir)
         points = model_points if model_points is not None else _part_points(truth, scan, parts)
         rows.append(_evaluate_record(record, scan, truth, points, symmetry or _symmetry(truth), thresholds,
                                      confident))
@@ -314,6 +322,16 @@ def _ground_truth(gt_dir: str | Path, scan: str) -> dict:
     return load_ground_truth(path)
 
 
+def _check_same_scan(record: dict, truth: dict, scan: str, gt_dir: str | Path) -> None:
+    """Refuse a record made from other bytes than the scan of its ground truth's scene (where both say)."""
+    made_from, truth_of = record.get("scan_sha256"), truth.get("scan_sha256")
+    if made_from and truth_of and made_from != truth_of:
+        raise ValueError(f"{scan}: the results were made from a scan (SHA-256 {made_from[:12]}..., "
+                         f"{record.get('scan_bytes')} bytes) other than the one of the scene in {gt_dir} "
+                         f"(SHA-256 {truth_of[:12]}..., {truth.get('scan_bytes')} bytes): the ground truth of "
+                         "another scene with the same name? Give the folder the scans were simulated into")
+
+
 def _part_points(truth: dict, scan: str, cache: dict[str, np.ndarray]) -> np.ndarray:
     """Vertices of the generated part the ground truth names, built once per name."""
     name = truth.get("part")
@@ -390,10 +408,7 @@ def format_table(report: EvaluationReport) -> str:
 
 def write_summary(report: EvaluationReport, path: str | Path) -> Path:
     """Write the summary, the settings and the rows as JSON to `path`; return the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report.to_dict(), indent=1) + "\n")
-    return path
+    return write_text_atomic(path, json.dumps(report.to_dict(), indent=1) + "\n")
 
 
 def _scan_table(report: EvaluationReport) -> str:

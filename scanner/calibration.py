@@ -20,6 +20,10 @@ import numpy as np
 # Relative disagreement tolerated between pulses_per_profile and
 # pulses_per_mm * profile_distance_mm (the scanner software rounds to 3 decimals).
 PULSES_PER_PROFILE_RTOL = 1e-3
+# The most pixels a range image may have: 8192 x 8192 (a 512 MiB height map in float64, and the
+# pipeline holds several), far above the IVC-3D's 1536 points a profile. Readers refuse larger
+# images from their headers, before anything is allocated.
+MAX_PIXELS = 8192 * 8192
 
 
 def _is_number(value: object) -> bool:
@@ -122,6 +126,9 @@ class Calibration:
             if not (_is_number(value) and math.isfinite(value) and float(value).is_integer() and value > 0):
                 raise CalibrationError(f"{source}: {key} must be a positive integer, got {value!r}")
             object.__setattr__(self, key, int(value))
+        if self.number_of_profiles * self.width_px > MAX_PIXELS:
+            raise CalibrationError(f"{source}: {self.number_of_profiles} profiles of {self.width_px} px is more than "
+                                   f"the {MAX_PIXELS} pixels binpick reads (scanner.calibration.MAX_PIXELS)")
         if not _is_number(self.z_offset_mm) or not math.isfinite(self.z_offset_mm):
             raise CalibrationError(f"{source}: z_offset_mm must be a finite number, got {self.z_offset_mm!r}")
         object.__setattr__(self, "z_offset_mm", float(self.z_offset_mm))
@@ -174,19 +181,30 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
         """Read a calibration JSON file."""
+        from .files import require_regular_file
+
         path = Path(path)
+        if path.is_dir():
+            raise CalibrationError(f"{path}: is a folder, not a calibration JSON file")
         try:
-            data = json.loads(path.read_text())
+            require_regular_file(path, "calibration file")  # a FIFO would block the read for ever
+            text = path.read_text()
         except FileNotFoundError:
             raise CalibrationError(f"{path}: calibration file not found") from None
-        except IsADirectoryError:
-            raise CalibrationError(f"{path}: is a folder, not a calibration JSON file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except UnicodeDecodeError as exc:
+            raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
+        except ValueError as exc:  # not a regular file
+            raise CalibrationError(str(exc)) from None
+        except OSError as exc:
+            raise CalibrationError(f"{path}: cannot read the calibration ({exc.strerror or exc})") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
             raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
         return cls.from_dict(data, source=str(path))
 
     def save(self, path: str | Path) -> Path:
         """Write this calibration as JSON."""
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        return path
+        from .files import write_text_atomic
+
+        return write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")

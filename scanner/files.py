@@ -8,11 +8,26 @@
   old file as it was, never half a new one.
 - A device or a pipe (``/dev/stdout``) is written to directly: it cannot be replaced.
 - An operating-system error becomes an `OutputError` that names the path and the cause.
+- A library that writes only by file name (Open3D, matplotlib) writes to a temporary
+  name beside the target with the same suffix (`atomic_path`), renamed the same way.
+- JSON Lines results (`JsonLinesWriter`) are the one exception to the temporary file:
+  they are appended to the target a whole line per write, so that a batch's finished
+  scans are on disk as it goes (``tail -f``) and after a kill. A write that fails half
+  way (a full disk) is cut back to the last whole line; a run holds an exclusive lock
+  on the file, so a second run writing the same file is refused instead of mixing its
+  lines in. Readers skip, and report, a last line without its newline
+  (`read_json_lines`), which only a power cut can leave.
+- Inputs are opened only when they are regular files (`require_regular_file`): a FIFO
+  or a device named as a calibration or a scan would block a read for ever.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import json
 import os
+import stat
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -116,3 +131,186 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     with atomic_output(path, "wb") as handle:
         handle.write(data)
     return Path(path)
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary file name beside `path`, with its suffix, renamed to `path` when the block ends without error.
+
+    For libraries that write only by name (``open3d.io.write_point_cloud``). The
+    block writes the file at the yielded path; on any exception it is removed and
+    `path` is left as it was.
+
+    Raises
+    ------
+    OutputError
+        The folder cannot be written, or the block wrote nothing at the yielded path.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, not a file to write")
+    temporary = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        descriptor, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
+        os.close(descriptor)
+        temporary = Path(name)
+        yield temporary
+        if not temporary.is_file() or temporary.stat().st_size == 0:
+            raise OutputError(f"{path}: cannot write (nothing was written)")
+        with temporary.open("rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+        temporary = None
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        if temporary is not None:
+            try:
+                os.unlink(temporary)
+            except OSError:
+                pass
+
+
+def require_regular_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """`path` as a Path if it names a regular file (links followed); else raise `FileNotFoundError` or `ValueError`.
+
+    Checked by `os.stat` before anything opens the file: a FIFO or a device would
+    block a read for ever, a folder cannot be read as a file.
+    """
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: {what} not found") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(mode):
+        raise ValueError(f"{path}: is a folder, not a {what}")
+    if not stat.S_ISREG(mode):
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
+        raise ValueError(f"{path}: is {kind}, not a regular file; a {what} is read from a file")
+    return path
+
+
+class JsonLinesWriter:
+    """Append JSON records to a ``.jsonl`` file, one whole line per write (see the module's description).
+
+    Parameters
+    ----------
+    path : path-like
+        Created, or emptied once the lock is held. A device or a pipe (``/dev/stdout``)
+        is written to as it is.
+
+    Raises
+    ------
+    OutputError
+        The file cannot be created or written, or another run holds its lock.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.lines = 0
+        self._descriptor: int | None = None
+        if self.path.is_dir():
+            raise OutputError(f"{self.path}: is a folder, not a file to write")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            descriptor = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+        self._regular = stat.S_ISREG(os.fstat(descriptor).st_mode)
+        if self._regular:
+            try:
+                fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(descriptor)
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise OutputError(f"{self.path}: another binpick run is writing this file; "
+                                      "wait for it or choose another output") from None
+                raise OutputError(f"{self.path}: cannot lock ({exc.strerror or exc})") from None
+            os.ftruncate(descriptor, 0)
+        self._descriptor = descriptor
+        self._size = 0
+
+    def write(self, record: dict) -> None:
+        """Write `record` as one line; on failure cut the file back to its last whole line and raise `OutputError`."""
+        if self._descriptor is None:
+            raise OutputError(f"{self.path}: already closed")
+        data = (json.dumps(record) + "\n").encode("utf-8")
+        written = 0
+        try:
+            while written < len(data):
+                written += os.write(self._descriptor, data[written:])
+        except OSError as exc:
+            self._cut_back()
+            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc}); "
+                              f"the {self.lines} record(s) before are intact") from None
+        self._size += len(data)
+        self.lines += 1
+
+    def _cut_back(self) -> None:
+        if self._regular:
+            try:
+                os.ftruncate(self._descriptor, self._size)
+            except OSError:
+                pass
+
+    def close(self) -> None:
+        """Flush to disk and release the lock."""
+        if self._descriptor is None:
+            return
+        descriptor, self._descriptor = self._descriptor, None
+        try:
+            if self._regular:
+                os.fsync(descriptor)
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+        finally:
+            os.close(descriptor)  # closing releases the lock
+
+    def __enter__(self) -> "JsonLinesWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_json_lines(path: str | os.PathLike) -> tuple[list[dict], str | None]:
+    """The records of a ``.jsonl`` file, and a warning if its last line was cut off (skipped).
+
+    Raises
+    ------
+    ValueError
+        A line other than an unfinished last one is not a JSON object.
+    """
+    path = require_regular_file(path, "results file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a JSON Lines file (binary content)") from None
+    lines = text.split("\n")
+    unfinished = lines.pop() if lines else ""   # text after the last newline
+    records, warning = [], None
+    for number, line in enumerate(lines, start=1):
+        if line.strip():
+            records.append(_json_object(line, path, number))
+    if unfinished.strip():
+        try:
+            records.append(_json_object(unfinished, path, len(lines) + 1))
+        except ValueError:
+            warning = (f"{path}: line {len(lines) + 1} is cut off (no newline, not whole JSON): "
+                       "skipped, an interrupted write")
+    return records, warning
+
+
+def _json_object(line: str, path: Path, number: int) -> dict:
+    try:
+        value = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: line {number} is not JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: line {number} is not a JSON object, got {type(value).__name__}")
+    return value

@@ -10,15 +10,29 @@ Formats (DESIGN.md, "Scan on disk"):
   (the highest point per pixel).
 
 Every failure raises `ScanError` (or `CalibrationError`) with the file and the problem.
+Readers check what the libraries under them report instead of trusting it, and refuse
+sizes before they allocate:
+
+- only regular files are opened (a FIFO would block the read for ever);
+- a PNG's or TIFF's size is read from its header (the PNG's IHDR chunk, PIL for TIFF)
+  and checked against the calibration before the image is decoded;
+- a ``.npy`` array's shape is read from its header (memory-mapped) before it is loaded;
+- a point cloud's header is parsed here: a binary PLY or PCD shorter than its header
+  promises, or one Open3D reads fewer points of than declared, is refused (Open3D only
+  prints a warning and hands back points at 0 or garbage); so is a cloud with
+  non-finite coordinates, and one whose grid would exceed the calibration or
+  `scanner.calibration.MAX_PIXELS`, or most of whose points fall off the grid.
 """
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
 
-from .calibration import Calibration, CalibrationError
+from .calibration import MAX_PIXELS, Calibration, CalibrationError
+from .files import atomic_output, atomic_path, require_regular_file
 from .scan import Scan, ScanError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
@@ -26,6 +40,15 @@ TEXT_SUFFIXES = (".csv", ".txt")
 ARRAY_SUFFIXES = (".npy",)
 CLOUD_SUFFIXES = (".ply", ".pcd")
 SCAN_SUFFIXES = IMAGE_SUFFIXES + TEXT_SUFFIXES + ARRAY_SUFFIXES + CLOUD_SUFFIXES
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# A point cloud most of whose points fall off the calibration's grid is in another frame or garbage.
+MIN_ON_GRID_FRACTION = 0.5
+# Bytes of the PLY/PCD scalar types.
+PLY_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+                  "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+# A point-cloud header is at most this long.
+CLOUD_HEADER_BYTES = 1 << 16
 
 
 def calibration_path(scan_path: str | Path) -> Path:
@@ -76,18 +99,26 @@ def read_scan(path: str | Path, calibration: Calibration | str | Path | None = N
     if suffix not in SCAN_SUFFIXES:
         raise ScanError(f"{path}: unknown scan format {suffix or '(no suffix)'!r}; "
                         f"expected one of {', '.join(SCAN_SUFFIXES)}")
-    if not path.is_file():
-        raise ScanError(f"{path}: file not found")
+    try:
+        require_regular_file(path, "scan")
+    except FileNotFoundError:
+        raise ScanError(f"{path}: file not found") from None
+    except ValueError as exc:
+        raise ScanError(str(exc)) from None
     if path.stat().st_size == 0:
         raise ScanError(f"{path}: file is empty")
     if suffix in IMAGE_SUFFIXES:
-        scan = Scan.from_raw(_read_raw_image(path), find_calibration(path, calibration), str(path))
+        shape = image_header_shape(path)
+        cal = find_calibration(path, calibration)
+        cal.check_image(shape, str(path))  # before decoding: a header may claim gigapixels
+        scan = Scan.from_raw(_read_raw_image(path), cal, str(path))
     elif suffix in CLOUD_SUFFIXES:
         scan = _read_cloud(path, _optional_calibration(path, calibration))
     else:
-        heights = _read_text_heights(path) if suffix in TEXT_SUFFIXES else _read_npy_heights(path)
+        given = _optional_calibration(path, calibration)
+        heights = _read_text_heights(path) if suffix in TEXT_SUFFIXES else _read_npy_heights(path, given)
         heights[heights == 0] = np.nan
-        cal = _optional_calibration(path, calibration) or Calibration().with_shape(heights.shape)
+        cal = given or _default_calibration(heights.shape, path)
         scan = Scan(heights, cal, str(path))
     if not scan.valid.any():
         raise ScanError(f"{path}: the scan has no valid pixels (every value is missing)")
@@ -105,19 +136,24 @@ def write_scan(scan: Scan, path: str | Path, write_calibration: bool = True) -> 
 
     path = Path(path)
     suffix = path.suffix.lower()
-    path.parent.mkdir(parents=True, exist_ok=True)
     if suffix in IMAGE_SUFFIXES:
-        if not cv2.imwrite(str(path), scan.to_raw()):
-            raise ScanError(f"{path}: could not write the image")
+        encoded, data = cv2.imencode(suffix, scan.to_raw())
+        if not encoded:
+            raise ScanError(f"{path}: could not encode the image")
+        with atomic_output(path, "wb") as handle:
+            handle.write(data.tobytes())
     elif suffix in TEXT_SUFFIXES:
-        np.savetxt(path, scan.heights, delimiter=",", fmt="%.4f")
+        with atomic_output(path, "wb") as handle:
+            np.savetxt(handle, scan.heights, delimiter=",", fmt="%.4f")
     elif suffix in ARRAY_SUFFIXES:
-        np.save(path, scan.heights)
+        with atomic_output(path, "wb") as handle:
+            np.save(handle, scan.heights)
     elif suffix in CLOUD_SUFFIXES:
         import open3d as o3d
 
-        if not o3d.io.write_point_cloud(str(path), scan.to_pointcloud(), write_ascii=False):
-            raise ScanError(f"{path}: could not write the point cloud")
+        with atomic_path(path) as temporary:
+            if not o3d.io.write_point_cloud(str(temporary), scan.to_pointcloud(), write_ascii=False):
+                raise ScanError(f"{path}: could not write the point cloud")
     else:
         raise ScanError(f"{path}: unknown scan format {suffix!r}; expected one of {', '.join(SCAN_SUFFIXES)}")
     if write_calibration:
@@ -129,6 +165,46 @@ def _optional_calibration(path: Path, calibration: Calibration | str | Path | No
     if calibration is None and not calibration_path(path).exists():
         return None
     return find_calibration(path, calibration)
+
+
+def _default_calibration(shape: tuple[int, int], path: Path) -> Calibration:
+    """The thesis's calibration with the shape of a matrix read without one."""
+    if shape[0] * shape[1] > MAX_PIXELS:
+        raise ScanError(f"{path}: {shape[0]} x {shape[1]} pixels is more than the {MAX_PIXELS} binpick reads "
+                        "(scanner.calibration.MAX_PIXELS)")
+    return Calibration().with_shape(shape)
+
+
+def image_header_shape(path: str | Path) -> tuple[int, int]:
+    """(rows, columns) of a PNG or TIFF from its header alone, without decoding the image.
+
+    A PNG's size is in its IHDR chunk (the first after the signature); a TIFF's is
+    read by PIL, which opens lazily.
+    """
+    path = Path(path)
+    with path.open("rb") as handle:
+        head = handle.read(24)
+    if head[:8] == PNG_SIGNATURE:
+        if len(head) < 24 or head[12:16] != b"IHDR":
+            raise ScanError(f"{path}: cannot decode the image (corrupt or truncated file)")
+        width, height = struct.unpack(">II", head[16:24])
+        return (height, width)
+    if path.suffix.lower() == ".png":
+        raise ScanError(f"{path}: cannot decode the image (corrupt or truncated file)")
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PIL warns of damaged tags that the decoder then refuses
+            with Image.open(path) as image:
+                width, height = image.size
+    except Image.DecompressionBombError as exc:
+        raise ScanError(f"{path}: the image header gives a size too large to read ({exc})") from None
+    except Exception:  # noqa: BLE001 -- PIL raises many kinds on a damaged header
+        raise ScanError(f"{path}: cannot decode the image (corrupt or truncated file)") from None
+    return (height, width)
 
 
 def _read_raw_image(path: Path) -> np.ndarray:
@@ -167,9 +243,10 @@ def _read_text_heights(path: Path) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
-def _read_npy_heights(path: Path) -> np.ndarray:
+def _read_npy_heights(path: Path, calibration: Calibration | None = None) -> np.ndarray:
+    """The array of a ``.npy`` file, its shape checked from the header (memory-mapped) before it is read."""
     try:
-        heights = np.load(path, allow_pickle=False)
+        heights = np.load(path, allow_pickle=False, mmap_mode="r")
     except (ValueError, OSError, EOFError) as exc:
         raise ScanError(f"{path}: cannot read the .npy array (corrupt or truncated file: {exc})") from None
     if heights.ndim != 2:
@@ -178,33 +255,129 @@ def _read_npy_heights(path: Path) -> np.ndarray:
         raise ScanError(f"{path}: the height matrix is empty, shape {heights.shape}")
     if not np.issubdtype(heights.dtype, np.number):
         raise ScanError(f"{path}: a height matrix holds numbers, got dtype {heights.dtype}")
-    return heights.astype(np.float64)
+    if calibration is not None:
+        calibration.check_image(heights.shape, str(path))
+    elif heights.size > MAX_PIXELS:
+        _default_calibration(heights.shape, path)
+    return np.array(heights, dtype=np.float64)
+
+
+def cloud_header(path: str | Path) -> tuple[int, int | None, int]:
+    """What a PLY or PCD header declares: (points, bytes of the body it promises or None for ASCII, header bytes).
+
+    For a binary PLY the body's length counts the vertex element and every element
+    before it of fixed-size properties; for a binary PCD, POINTS times the sizes of
+    its fields. Raises `ScanError` for a header that cannot be parsed.
+    """
+    path = Path(path)
+    with path.open("rb") as handle:
+        head = handle.read(CLOUD_HEADER_BYTES)
+    parse = _ply_header if path.suffix.lower() == ".ply" else _pcd_header
+    try:
+        return parse(head)
+    except (ValueError, KeyError, IndexError, UnicodeDecodeError):
+        raise ScanError(f"{path}: not a readable {path.suffix[1:].upper()} point cloud (bad header)") from None
+
+
+def _ply_header(head: bytes) -> tuple[int, int | None, int]:
+    end = head.index(b"end_header")
+    length = head.index(b"\n", end) + 1
+    lines = head[:length].decode("ascii").splitlines()
+    if lines[0].strip() != "ply":
+        raise ValueError("not a PLY")
+    binary = any(line.split()[:2] == ["format", "binary_little_endian"] or
+                 line.split()[:2] == ["format", "binary_big_endian"] for line in lines)
+    elements: list[list] = []  # [name, count, bytes per item or None]
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and elements:
+            if words[1] == "list":
+                elements[-1][2] = None
+            elif elements[-1][2] is not None:
+                elements[-1][2] += PLY_TYPE_BYTES[words[1]]
+    vertex = next(i for i, e in enumerate(elements) if e[0] == "vertex")
+    body = None
+    if binary and all(e[2] is not None for e in elements[:vertex + 1]):
+        body = sum(e[1] * e[2] for e in elements[:vertex + 1])
+    return elements[vertex][1], body, length
+
+
+def _pcd_header(head: bytes) -> tuple[int, int | None, int]:
+    fields: dict[str, list[str]] = {}
+    offset = 0
+    for raw in head.split(b"\n"):
+        offset += len(raw) + 1
+        line = raw.decode("ascii").strip()
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        fields[key.upper()] = values
+        if key.upper() == "DATA":
+            break
+    if "DATA" not in fields:
+        raise ValueError("no DATA line")
+    points = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+    body = None
+    if fields["DATA"][0].lower() == "binary":
+        sizes = [int(v) for v in fields["SIZE"]]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+        body = points * sum(size * count for size, count in zip(sizes, counts))
+    return points, body, offset
+
+
+def _read_cloud_points(path: Path) -> np.ndarray:
+    """The (N, 3) points of a PLY or PCD, refused unless Open3D read every point the header declares."""
+    import open3d as o3d
+
+    declared, body, header = cloud_header(path)
+    if declared == 0:
+        raise ScanError(f"{path}: the point cloud is empty or could not be read")
+    size = path.stat().st_size
+    if body is not None and size < header + body:
+        raise ScanError(f"{path}: the point cloud is truncated: its header declares {declared} points in "
+                        f"{header + body} bytes, the file has {size}")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    points = np.asarray(cloud.points)
+    if len(points) != declared:
+        raise ScanError(f"{path}: the point cloud could not be read: {len(points)} of the {declared} points "
+                        "its header declares (corrupt or truncated file)")
+    bad = int((~np.all(np.isfinite(points), axis=1)).sum())
+    if bad:
+        raise ScanError(f"{path}: {bad} of the {declared} points have non-finite coordinates (NaN or infinity); "
+                        "corrupt file, or remove them before")
+    return points
 
 
 def _read_cloud(path: Path, calibration: Calibration | None) -> Scan:
-    """Resample a point cloud onto the pixel grid: the highest point per pixel."""
-    import open3d as o3d
+    """Resample a point cloud onto the pixel grid: the highest point per pixel.
 
-    cloud = o3d.io.read_point_cloud(str(path))
-    points = np.asarray(cloud.points)
-    if points.size == 0:
-        raise ScanError(f"{path}: the point cloud is empty or could not be read")
-    points = points[np.all(np.isfinite(points), axis=1)]
-    if points.size == 0:
-        raise ScanError(f"{path}: the point cloud has no finite points")
+    Without a calibration the grid is the thesis's pitch over the cloud's extent from
+    the origin, refused before it is allocated if it would exceed `MAX_PIXELS`.
+    """
+    points = _read_cloud_points(path)
     if calibration is None:
         base = Calibration()
-        cols = int(np.floor(points[:, 0].max() / base.x_pitch_mm + 0.5)) + 1
-        rows = int(np.floor(points[:, 1].max() / base.y_pitch_mm + 0.5)) + 1
-        calibration = base.with_shape((max(rows, 1), max(cols, 1)))
-    c = np.floor(points[:, 0] / calibration.x_pitch_mm + 0.5).astype(np.int64)
-    r = np.floor(points[:, 1] / calibration.y_pitch_mm + 0.5).astype(np.int64)
+        cols = int(np.floor(max(points[:, 0].max(), 0.0) / base.x_pitch_mm + 0.5)) + 1
+        rows = int(np.floor(max(points[:, 1].max(), 0.0) / base.y_pitch_mm + 0.5)) + 1
+        if rows * cols > MAX_PIXELS:
+            raise ScanError(f"{path}: the cloud reaches x = {points[:, 0].max():.6g}, y = {points[:, 1].max():.6g} mm: "
+                            f"a grid of {rows} x {cols} pixels at the thesis's pitch, more than the {MAX_PIXELS} "
+                            "binpick reads; give the scanner's calibration (--calibration) or crop the cloud")
+        calibration = base.with_shape((rows, cols))
+    c = np.floor(points[:, 0] / calibration.x_pitch_mm + 0.5)
+    r = np.floor(points[:, 1] / calibration.y_pitch_mm + 0.5)
     rows, cols = calibration.shape
     inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
     if not inside.any():
         raise ScanError(f"{path}: no point lies on the calibration's {rows} x {cols} pixel grid "
                         "(the scanner frame has its origin at pixel (0, 0))")
+    if inside.mean() < MIN_ON_GRID_FRACTION:
+        raise ScanError(f"{path}: only {int(inside.sum())} of {len(points)} points lie on the calibration's "
+                        f"{rows} x {cols} pixel grid (another frame, or a corrupt file)")
     heights = np.full((rows, cols), -np.inf)
-    np.maximum.at(heights, (r[inside], c[inside]), points[inside, 2])
+    np.maximum.at(heights, (r[inside].astype(np.int64), c[inside].astype(np.int64)), points[inside, 2])
     heights[np.isinf(heights)] = np.nan
     return Scan(heights, calibration, str(path))

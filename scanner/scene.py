@@ -7,11 +7,15 @@ Two modes follow the thesis's two tests (§4):
   taken out, the rest settles again and is rescanned, until the bin is empty (Test 1).
 
 Each scene is written as ``NAME.png`` (the range image), ``NAME.json`` (its
-calibration) and ``NAME.gt.json`` (the ground truth, see `ground_truth`).
+calibration) and ``NAME.gt.json`` (the ground truth, see `ground_truth`), each file
+through a temporary renamed into place; the ground truth records the SHA-256 and size
+of the PNG it belongs to (``scan_sha256``, ``scan_bytes``), which evaluation compares
+with the results' own.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +25,7 @@ import numpy as np
 import trimesh
 
 from .calibration import Calibration
+from .files import require_regular_file, write_text_atomic
 from .io import write_scan
 from .ivc3d import IVC3DConfig, VirtualIVC3D, VirtualScan, cast_down, raycasting_scene
 from .parts import Part, bundled_bolt
@@ -29,6 +34,13 @@ from .scan import pixel_coordinates
 
 GROUND_TRUTH_SUFFIX = ".gt.json"
 GROUND_TRUTH_VERSION = 1
+# Keys a ground-truth file must have, and each instance record.
+GROUND_TRUTH_KEYS = ("part", "instances")
+INSTANCE_KEYS = ("id", "pose", "pickable")
+
+
+class GroundTruthError(ValueError):
+    """A ground-truth file that cannot be read or lacks what it must hold; the message names the file."""
 
 
 @dataclass(frozen=True)
@@ -84,7 +96,9 @@ class Scene:
         """Write ``NAME.png``, ``NAME.json`` and ``NAME.gt.json`` into `folder`; return the PNG's path."""
         folder = Path(folder)
         png = write_scan(self.scan, folder / f"{self.name}.png")
-        (folder / f"{self.name}{GROUND_TRUTH_SUFFIX}").write_text(json.dumps(self.truth, indent=1) + "\n")
+        data = png.read_bytes()
+        truth = {**self.truth, "scan_sha256": hashlib.sha256(data).hexdigest(), "scan_bytes": len(data)}
+        write_text_atomic(folder / f"{self.name}{GROUND_TRUTH_SUFFIX}", json.dumps(truth, indent=1) + "\n")
         return png
 
 
@@ -187,13 +201,49 @@ def instance_labels(part: Part, poses: np.ndarray, calibration: Calibration) -> 
 
 
 def load_ground_truth(path: str | Path) -> dict:
-    """Read a ``NAME.gt.json`` (or the ground truth beside ``NAME.png``)."""
+    """Read a ``NAME.gt.json`` (or the ground truth beside ``NAME.png``).
+
+    Raises
+    ------
+    GroundTruthError
+        For a file that is missing, not a regular file, not JSON, or lacks a key it
+        must have (``part``, ``instances``, and each instance's ``id``, ``pose``,
+        ``pickable``), or whose poses are not 4 x 4 matrices of finite numbers.
+    """
     path = Path(path)
     if not path.name.endswith(GROUND_TRUTH_SUFFIX):
         path = path.with_suffix("").with_suffix(GROUND_TRUTH_SUFFIX) if path.suffix else path
-    truth = json.loads(path.read_text())
-    for record in truth["instances"]:
-        record["pose"] = np.asarray(record["pose"], dtype=float)
+    try:
+        require_regular_file(path, "ground-truth file")
+        truth = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise GroundTruthError(f"{path}: ground-truth file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise GroundTruthError(f"{path}: not valid JSON ({exc})") from None
+    except ValueError as exc:
+        raise GroundTruthError(str(exc)) from None
+    except OSError as exc:
+        raise GroundTruthError(f"{path}: cannot read the ground truth ({exc.strerror or exc})") from None
+    if not isinstance(truth, dict):
+        raise GroundTruthError(f"{path}: a ground truth is a JSON object, got {type(truth).__name__}")
+    missing = [key for key in GROUND_TRUTH_KEYS if key not in truth]
+    if missing:
+        raise GroundTruthError(f"{path}: not a ground truth: missing key {missing[0]!r}")
+    if not isinstance(truth["instances"], list):
+        raise GroundTruthError(f"{path}: 'instances' must be a list, got {type(truth['instances']).__name__}")
+    truth.setdefault("topmost", None)
+    truth.setdefault("pick_order", [])
+    for number, record in enumerate(truth["instances"]):
+        absent = [key for key in INSTANCE_KEYS if not isinstance(record, dict) or key not in record]
+        if absent:
+            raise GroundTruthError(f"{path}: instance {number} has no {absent[0]!r}")
+        try:
+            pose = np.asarray(record["pose"], dtype=float)
+        except (TypeError, ValueError):
+            pose = np.zeros(0)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise GroundTruthError(f"{path}: instance {number}'s pose is not a 4 x 4 matrix of finite numbers")
+        record["pose"] = pose
     return truth
 
 

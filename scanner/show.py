@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .calibration import Calibration
+from .files import atomic_output
 from .spikes import lower_virtual_plane
 
 MISSING_RGB = (0.85, 0.0, 0.85)  # magenta: no data
@@ -102,7 +103,9 @@ def save_height_picture(heights: np.ndarray, calibration: Calibration, path: str
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        with atomic_output(path, "wb") as handle:  # a temporary renamed into place (scanner.files)
+            fig.savefig(handle, format="png")
+    finally:
+        plt.close(fig)
     return path
