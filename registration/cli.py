@@ -313,7 +313,7 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
             bar.update(1)
         summary = locate_batch(paths, locator, out, load_calibration(calibration_path), overlay_dir, progress)
     click.echo(f"wrote {out}: {summary.ok} with a pick, {summary.no_candidate} with nothing to pick, "
-               f"{summary.error} failed")
+               f"{summary.error} failed" + (f", {summary.warned} with warnings" if summary.warned else ""))
     if summary.error:
         sys.exit(EXIT_FAILURES)
 
