@@ -40,6 +40,10 @@ class BinpickGroup(click.Group):
         except USER_ERRORS as exc:
             click.echo(f"binpick: error: {_one_line(exc)}", err=True)
             ctx.exit(EXIT_BAD_INPUT)
+        except OSError as exc:  # a full disk, an I/O error: the path and the cause, not a traceback
+            where = f"{exc.filename}: " if exc.filename else ""
+            click.echo(f"binpick: error: {where}{_one_line(exc) if not exc.strerror else exc.strerror}", err=True)
+            ctx.exit(EXIT_BAD_INPUT)
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
@@ -204,7 +208,12 @@ def build_db(model, out, calibration_path, step_deg, sampling, symmetry, axis, s
             bar.total = total
             bar.update(done)
         db = build_database(mesh, calibration, config, part_name=name, progress=progress)
-    db.save(out)
+    try:
+        db.save(out)
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write ({exc.strerror or exc})") from None
     kind = db.header["sampling"]["kind"]
     click.echo(f"wrote {out}: {len(db)} templates of {name} ({kind}, {step_deg:g} deg), "
                f"{db.template_shape[0]} x {db.template_shape[1]} px, symmetry {db.header['symmetry']}")

@@ -262,12 +262,22 @@ def _read_npy_heights(path: Path, calibration: Calibration | None = None) -> np.
     return np.array(heights, dtype=np.float64)
 
 
-def cloud_header(path: str | Path) -> tuple[int, int | None, int]:
-    """What a PLY or PCD header declares: (points, bytes of the body it promises or None for ASCII, header bytes).
+def cloud_header(path: str | Path) -> tuple[int, int | None, int, list[int] | None]:
+    """What a PLY or PCD header declares.
 
-    For a binary PLY the body's length counts the vertex element and every element
-    before it of fixed-size properties; for a binary PCD, POINTS times the sizes of
-    its fields. Raises `ScanError` for a header that cannot be parsed.
+    Returns
+    -------
+    points : int
+    body : int or None
+        Bytes of the body a binary file promises: for a PLY the vertex element and every
+        element before it of fixed-size properties, for a PCD POINTS times its fields'
+        sizes. None for ASCII.
+    header : int
+        Bytes of the header.
+    columns : list of int or None
+        For an ASCII file whose points come first: the columns of x, y and z in a row.
+
+    Raises `ScanError` for a header that cannot be parsed.
     """
     path = Path(path)
     with path.open("rb") as handle:
@@ -301,7 +311,16 @@ def _ply_header(head: bytes) -> tuple[int, int | None, int]:
     body = None
     if binary and all(e[2] is not None for e in elements[:vertex + 1]):
         body = sum(e[1] * e[2] for e in elements[:vertex + 1])
-    return elements[vertex][1], body, length
+    columns = None
+    if not binary and vertex == 0:
+        names = []
+        for line in lines[lines.index(next(x for x in lines if x.split()[:2] == ["element", "vertex"])) + 1:]:
+            words = line.split()
+            if words[:1] != ["property"]:
+                break
+            names.append(words[-1])
+        columns = [names.index(axis) for axis in ("x", "y", "z")]
+    return elements[vertex][1], body, length, columns
 
 
 def _pcd_header(head: bytes) -> tuple[int, int | None, int]:
@@ -319,28 +338,35 @@ def _pcd_header(head: bytes) -> tuple[int, int | None, int]:
     if "DATA" not in fields:
         raise ValueError("no DATA line")
     points = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
-    body = None
+    sizes = [int(v) for v in fields["SIZE"]]
+    counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    body = columns = None
     if fields["DATA"][0].lower() == "binary":
-        sizes = [int(v) for v in fields["SIZE"]]
-        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
         body = points * sum(size * count for size, count in zip(sizes, counts))
-    return points, body, offset
+    elif fields["DATA"][0].lower() == "ascii":
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+        names = list(fields["FIELDS"])
+        columns = [int(starts[names.index(axis)]) for axis in ("x", "y", "z")]
+    return points, body, offset, columns
 
 
 def _read_cloud_points(path: Path) -> np.ndarray:
     """The (N, 3) points of a PLY or PCD, refused unless Open3D read every point the header declares."""
     import open3d as o3d
 
-    declared, body, header = cloud_header(path)
+    declared, body, header, columns = cloud_header(path)
     if declared == 0:
         raise ScanError(f"{path}: the point cloud is empty or could not be read")
     size = path.stat().st_size
     if body is not None and size < header + body:
         raise ScanError(f"{path}: the point cloud is truncated: its header declares {declared} points in "
                         f"{header + body} bytes, the file has {size}")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
-    points = np.asarray(cloud.points)
+    if columns is not None:  # ASCII: parsed here, since Open3D hands back uninitialized memory for text it cannot read
+        points = _read_ascii_points(path, header, declared, columns)
+    else:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+        points = np.asarray(cloud.points)
     if len(points) != declared:
         raise ScanError(f"{path}: the point cloud could not be read: {len(points)} of the {declared} points "
                         "its header declares (corrupt or truncated file)")
@@ -349,6 +375,21 @@ def _read_cloud_points(path: Path) -> np.ndarray:
         raise ScanError(f"{path}: {bad} of the {declared} points have non-finite coordinates (NaN or infinity); "
                         "corrupt file, or remove them before")
     return points
+
+
+def _read_ascii_points(path: Path, header: int, declared: int, columns: list[int]) -> np.ndarray:
+    """The x, y, z columns of the first `declared` rows after an ASCII header."""
+    with path.open("rb") as handle:
+        handle.seek(header)
+        try:
+            table = np.loadtxt(handle, dtype=np.float64, max_rows=declared, ndmin=2, usecols=columns)
+        except (ValueError, IndexError) as exc:
+            raise ScanError(f"{path}: the point cloud's rows are not numbers ({' '.join(str(exc).split())[:80]})") \
+                from None
+    if len(table) != declared:
+        raise ScanError(f"{path}: the point cloud is truncated: its header declares {declared} points, "
+                        f"the file has {len(table)}")
+    return table
 
 
 def _read_cloud(path: Path, calibration: Calibration | None) -> Scan:
