@@ -51,6 +51,10 @@ MEMORY_LIMIT_BYTES = 6 << 30
 FILE_LIMIT_BYTES = 1500
 # Size of the tiny tmpfs of the "full disk" case.
 TMPFS_SIZE = "64k"
+# What the tmpfs's filler takes: all but one 4 KiB page, where four records of about 0.9 KB fit.
+TMPFS_ROOM_FILLER = 64 * 1024 - 4096
+# The first of the two concurrent runs locates this many scans, so that the second starts while it runs.
+CONCURRENT_SCANS = 12
 # The message column shows this many characters at most.
 MESSAGE_CHARS = 150
 
@@ -327,7 +331,7 @@ def cases() -> list[Case]:
         Case(".npy whose header says 100000 x 100000", [*LOCATE, "{w}/bomb.npy", *GOOD_AFTER, "-o", "{w}/r.jsonl"],
              RECORD, npy_fake_header, results="{w}/r.jsonl", fragment="bomb.npy"),
         Case("CSV with inf", [*LOCATE, "{w}/inf.csv", *GOOD_AFTER, "-o", "{w}/r.jsonl"], RECORD, csv_inf,
-             results="{w}/r.jsonl", fragment="inf.csv"),
+             results="{w}/r.jsonl", fragment="infinite"),
         Case("a FIFO as a scan", [*LOCATE, "{w}/pipe.png", *GOOD_AFTER, "-o", "{w}/r.jsonl"], RECORD,
              fifo("pipe.png"), results="{w}/r.jsonl", fragment="FIFO"),
         Case("a FIFO as --calibration", [*LOCATE, SCAN, "--calibration", "{w}/pipe.json", "-o", "{w}/r.jsonl"],
@@ -434,7 +438,7 @@ def judge(case: Case, w: Path, done: subprocess.CompletedProcess | None, before:
     elif case.expect == RECORD:
         clean &= done.returncode == 1 and bool(records) and records[0]["status"] == "error"
         clean &= all(r["status"] == "ok" for r in records[1:]) and len(records) == 1 + case.args.count(SCAN2)
-        message = records[0]["error"] if records else message
+        message = (records[0]["error"] or f"status {records[0]['status']}") if records else message
     else:
         clean &= done.returncode == 0
         warned = [line for line in done.stderr.splitlines() if "WARNING" in line]
@@ -473,12 +477,12 @@ def full_disk_case(w: Path) -> dict | None:
                       capture_output=True).returncode != 0:
         return None
     try:
-        (mount / "filler").write_bytes(bytes(64 * 1024 - 2048))  # room for a record and a bit
-        scans = [str(w / "scans/pile0000.png"), str(w / "scans/pile0001.png")] * 2
+        (mount / "filler").write_bytes(bytes(TMPFS_ROOM_FILLER))  # one 4 KiB page left: four records
+        scans = [str(w / "scans/pile0000.png"), str(w / "scans/pile0001.png")] * 4
         case = Case(f"locate onto a {TMPFS_SIZE} tmpfs that fills in the batch",
                     ["locate", "--db", str(w / "db.npz"), *scans, "-o", str(mount / "r.jsonl")],
                     results=str(mount / "r.jsonl"), fragment="No space left on device",
-                    record_check=lambda r: 1 <= len(r) < 4 and all(x["status"] == "ok" for x in r))
+                    record_check=lambda r: 1 <= len(r) < len(scans) and all(x["status"] == "ok" for x in r))
         return run_case(case, w)
     finally:
         subprocess.run(["umount", str(mount)], capture_output=True)
@@ -488,7 +492,7 @@ def concurrent_case(w: Path) -> dict:
     """Two ``locate`` runs started together on one results file: one writes, the other is refused."""
     out = w / "both.jsonl"
     out.unlink(missing_ok=True)
-    scans = [str(w / "scans/pile0000.png"), str(w / "scans/pile0001.png")] * 2
+    scans = [str(w / "scans/pile0000.png"), str(w / "scans/pile0001.png")] * (CONCURRENT_SCANS // 2)
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     command = [sys.executable, "-m", "registration.cli", "locate", "--db", str(w / "db.npz"), *scans, "-o", str(out)]
     first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
@@ -553,15 +557,18 @@ def markdown(rows: list[dict]) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "faults.md"))
+    parser.add_argument("--only", help="run only the cases whose name holds this text (to check a case)")
     args = parser.parse_args(argv)
+    wanted = (lambda name: args.only in name) if args.only else (lambda name: True)
     w = Path(tempfile.mkdtemp(prefix="binpick-faults-"))
     try:
         prepare(w)
         rows = []
-        for case in cases():
+        for case in filter(lambda c: wanted(c.name), cases()):
             rows.append(run_case(case, w))
             print(f"{'clean' if rows[-1]['clean'] else 'NOT CLEAN'}  {case.name}: {rows[-1]['message']}", flush=True)
-        for extra in (full_disk_case(w), concurrent_case(w), determinism_case(w)):
+        for make in (full_disk_case, concurrent_case, determinism_case):
+            extra = make(w) if wanted(make.__doc__) else None
             if extra is not None:
                 rows.append(extra)
                 print(f"{'clean' if extra['clean'] else 'NOT CLEAN'}  {extra['case']}: {extra['message']}",

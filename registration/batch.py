@@ -28,9 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from scanner.calibration import Calibration
+from database.store import DatabaseError
+from scanner.calibration import Calibration, CalibrationError
 from scanner.files import JsonLinesWriter, read_json_lines, refuse_inputs_as_outputs
 from scanner.io import IMAGE_SUFFIXES, SCAN_SUFFIXES, calibration_path, read_scan
+from scanner.scan import ScanError
 
 from .locate import LocateResult, Locator
 
@@ -38,6 +40,8 @@ log = logging.getLogger(__name__)
 
 # Files in a scan folder that are not scans: pictures binpick writes, ground truth, calibrations.
 NOT_SCANS = (".view.png", ".overlay.png", ".montage.png")
+# binpick's own errors, whose messages name the file with the problem already.
+NAMED_ERRORS = (ScanError, CalibrationError, DatabaseError)
 # Read a scan file this many bytes at a time for its digest.
 DIGEST_CHUNK = 1 << 20
 
@@ -116,13 +120,14 @@ def result_record(scan_name: str, result: LocateResult | None, error: str | None
 def failure_message(path: str | Path, exc: BaseException) -> str:
     """One line naming the scan and the cause, whatever raised it.
 
-    Messages of binpick's readers already start with the file; a library's own
-    (``Eigenvalues did not converge``) gets the file and the exception's kind.
+    Messages of binpick's readers already name the file with the problem (the scan,
+    or its calibration); a library's own (``Eigenvalues did not converge``) gets the
+    file and the exception's kind.
     """
     text = " ".join(str(exc).split())
     if isinstance(exc, MemoryError):
         return f"{path}: out of memory while locating ({text or 'MemoryError'})"
-    if str(path) in text:
+    if str(path) in text or isinstance(exc, NAMED_ERRORS):
         return text
     if isinstance(exc, OSError) and exc.strerror:
         target = f" {exc.filename}" if exc.filename else ""

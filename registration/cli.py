@@ -16,7 +16,7 @@ from scanner.calibration import Calibration, CalibrationError
 from scanner.files import OutputError, refuse_inputs_as_outputs
 from scanner.scan import ScanError
 
-from .options import ANGLE_DEG, FRACTION, NON_NEGATIVE, POSITIVE, ROI_MM, SEED, STEP_DEG, InputFile
+from .options import ANGLE_DEG, AXIS, FRACTION, NON_NEGATIVE, POSITIVE, ROI_MM, SEED, STEP_DEG, InputFile
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILURES = 1
@@ -179,7 +179,7 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
 @click.option("--symmetry", default="auto", show_default=True,
               help="auto (detect from the mesh), none, axial (continuous), or n for n-fold.")
-@click.option("--axis", default="0,0,1", show_default=True, help="Symmetry axis in the model frame, for --symmetry.")
+@click.option("--axis", default="0,0,1", show_default=True, type=AXIS, help="Symmetry axis in the model frame, for --symmetry.")
 @click.option("--scale", default=1.0, show_default=True, type=POSITIVE,
               help="Factor from the model's units to mm (1000 for metres).")
 @click.option("--occlusion/--no-occlusion", default=False, show_default=True,
@@ -253,8 +253,8 @@ def _parse_symmetry(text: str, axis_text: str, declared):
 
     from scanner.parts import Symmetry
 
-    try:
-        axis = np.array([float(a) for a in axis_text.split(",")])
+    try:  # a tuple parsed and checked by AXIS already, or the text of one
+        axis = np.array(axis_text if isinstance(axis_text, tuple) else [float(a) for a in axis_text.split(",")])
     except ValueError:
         raise UserError(f"--axis must be three numbers like 0,0,1, got {axis_text!r}") from None
     if axis.shape != (3,) or not np.isfinite(axis).all() or not np.linalg.norm(axis) > 0:

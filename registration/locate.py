@@ -370,7 +370,9 @@ _LOCATORS: dict[tuple[int, int], Locator] = {}
 def _locator(database: TemplateDatabase, config: LocateConfig | None) -> Locator:
     """A `Locator` per database and config, kept for repeated calls."""
     key = (id(database), id(config))
-    if key not in _LOCATORS or _LOCATORS[key].database is not database:
+    cached = _LOCATORS.get(key)
+    # ids are reused once an object is gone: the cached Locator must hold these very objects
+    if cached is None or cached.database is not database or (config is not None and cached.config is not config):
         _LOCATORS.clear()
         _LOCATORS[key] = Locator(database, config)
     return _LOCATORS[key]

@@ -44,14 +44,43 @@ def refuse_inputs_as_outputs(outputs: Iterable[str | os.PathLike | None],
 
     Paths that do not exist yet cannot be inputs; None entries are skipped.
     """
-    existing_inputs = [Path(p) for p in inputs if p is not None and Path(p).exists()]
+    existing_inputs = [Path(p) for p in inputs if p is not None and _exists(p)]
     for output in outputs:
-        if output is None or not Path(output).exists():
+        if output is None or not _exists(output):
             continue
         for given in existing_inputs:
-            if os.path.samefile(output, given):
+            if _same_file(output, given):
                 raise ValueError(f"{output}: the output is also an input ({given}); "
                                  "choose another output path")
+
+
+def _exists(path: str | os.PathLike) -> bool:
+    """Whether `path` names something; a name that cannot even be looked at (too long, a loop) does not."""
+    try:
+        os.stat(path)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _make_parent(path: Path) -> None:
+    """Create the folder of `path`; a parent that is a file is named."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), path.parent)
+        raise OutputError(f"{path}: cannot write ({blocker} is a file, not a folder)") from None
+
+
+def _cause(exc: OSError) -> str:
+    return exc.strerror or str(exc) or type(exc).__name__
 
 
 @contextmanager
@@ -86,7 +115,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
         return
     handle = temporary = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        _make_parent(path)
         descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
         handle = os.fdopen(descriptor, mode, **({"encoding": "utf-8"} if mode == "w" else {}))
         yield handle
@@ -95,8 +124,10 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
         handle.close()
         os.replace(temporary, path)
         temporary = None
+    except OutputError:
+        raise
     except OSError as exc:
-        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+        raise OutputError(f"{path}: cannot write ({_cause(exc)})") from None
     finally:
         if handle is not None and not handle.closed:
             try:
@@ -151,7 +182,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise OutputError(f"{path}: is a folder, not a file to write")
     temporary = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        _make_parent(path)
         descriptor, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
         os.close(descriptor)
         temporary = Path(name)
@@ -216,8 +247,8 @@ class JsonLinesWriter:
         self._descriptor: int | None = None
         if self.path.is_dir():
             raise OutputError(f"{self.path}: is a folder, not a file to write")
+        _make_parent(self.path)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
             descriptor = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
         except OSError as exc:
             raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None

@@ -117,6 +117,10 @@ def read_scan(path: str | Path, calibration: Calibration | str | Path | None = N
     else:
         given = _optional_calibration(path, calibration)
         heights = _read_text_heights(path) if suffix in TEXT_SUFFIXES else _read_npy_heights(path, given)
+        infinite = int(np.isinf(heights).sum())
+        if infinite:
+            raise ScanError(f"{path}: {infinite} height(s) are infinite; a height matrix marks missing data "
+                            "with NaN or 0")
         heights[heights == 0] = np.nan
         cal = given or _default_calibration(heights.shape, path)
         scan = Scan(heights, cal, str(path))

@@ -271,6 +271,26 @@ def test_a_ply_with_a_garbage_body_or_nan_values_is_refused(cloud, tmp_path):
         read_scan(nan, read_scan(cloud).calibration)
 
 
+def test_an_ascii_ply_with_text_for_numbers_is_refused(tmp_path):
+    """Open3D hands back uninitialized memory for it: once a 1 x 1 scan of a random height."""
+    path = tmp_path / "text.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nend_header\nthis is not\na point cloud\n")
+    with pytest.raises(ScanError, match=r"text\.ply: the point cloud's rows are not numbers"):
+        read_scan(path)
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nend_header\n1 2 3\n")
+    with pytest.raises(ScanError, match=r"text\.ply: the point cloud is truncated: .* 3 points, the file has 1"):
+        read_scan(path)
+
+
+def test_an_infinite_height_is_refused(tmp_path):
+    path = tmp_path / "inf.csv"
+    path.write_text("1,2,inf\n4,nan,6\n")
+    with pytest.raises(ScanError, match=r"inf\.csv: 1 height\(s\) are infinite"):
+        read_scan(path)
+
+
 @pytest.mark.parametrize("args", [
     ["build-db", "--occlusion", "--angle", "nan"], ["build-db", "--occlusion", "--angle", "0"],
     ["build-db", "--occlusion", "--angle", "90"], ["build-db", "--occlusion", "--angle=-10"],
@@ -467,3 +487,21 @@ def test_one_scan_gives_the_same_picks_across_processes_and_thread_counts(work):
     for other in runs[1:]:
         assert np.abs(np.array(other)[..., :3, 3] - reference[..., :3, 3]).max() <= 1e-6
         assert np.abs(np.array(other) - reference).max() <= 1e-6
+
+
+def test_the_locator_cache_never_hands_out_a_locator_for_another_config(work):
+    """`locate` caches by id(): an id that a garbage-collected config had must not find that config's Locator."""
+    from dataclasses import replace
+
+    from database.store import TemplateDatabase
+    from registration import locate as locate_module  # noqa: F401 -- the package exports the function
+    from registration.locate import LocateConfig, Locator
+
+    module = sys.modules["registration.locate"]
+    database = TemplateDatabase.load(work / "db.npz")
+    first = LocateConfig.for_database(database)
+    second = replace(first, max_picks=3)
+    module._LOCATORS.clear()
+    module._LOCATORS[(id(database), id(second))] = Locator(database, first)  # as a reused id would leave it
+    assert module._locator(database, second).config is second
+
