@@ -51,3 +51,56 @@ def test_a_full_disk_is_an_output_error(tmp_path):
     with pytest.raises(OutputError, match="/dev/full: cannot write"):
         write_text_atomic("/dev/full", "x" * 10)
     assert not os.path.isfile("/dev/full")
+
+
+def test_atomic_path_renames_what_a_library_wrote_by_name(tmp_path):
+    from scanner.files import atomic_path
+
+    target = tmp_path / "cloud.ply"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as temporary:
+            assert temporary.parent == tmp_path and temporary.suffix == ".ply"
+            temporary.write_text("half")
+            raise RuntimeError("killed")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["cloud.ply"]
+    with atomic_path(target) as temporary:
+        temporary.write_text("new")
+    assert target.read_text() == "new"
+    with pytest.raises(OutputError, match="nothing was written"):
+        with atomic_path(target):
+            pass
+    assert target.read_text() == "new"
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_only_regular_files_are_inputs(tmp_path):
+    from scanner.files import require_regular_file
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="pipe: is a FIFO, not a regular file"):
+        require_regular_file(fifo, "scan")
+    with pytest.raises(ValueError, match="is a folder, not a scan"):
+        require_regular_file(tmp_path, "scan")
+    with pytest.raises(FileNotFoundError, match="nowhere: scan not found"):
+        require_regular_file(tmp_path / "nowhere", "scan")
+    (tmp_path / "ok").write_text("x")
+    assert require_regular_file(tmp_path / "ok") == tmp_path / "ok"
+
+
+def test_json_lines_are_whole_and_a_second_writer_is_refused(tmp_path):
+    from scanner.files import JsonLinesWriter, read_json_lines
+
+    path = tmp_path / "r.jsonl"
+    path.write_text("old results\n")
+    with JsonLinesWriter(path) as writer:
+        assert path.read_text() == ""  # emptied once the lock is held
+        writer.write({"scan": "a"})
+        with pytest.raises(OutputError, match="another binpick run"):
+            JsonLinesWriter(path)
+        writer.write({"scan": "b"})
+    assert read_json_lines(path) == ([{"scan": "a"}, {"scan": "b"}], None)
+    path.write_text('{"scan": "a"}\n[1]\n')
+    with pytest.raises(ValueError, match="line 2 is not a JSON object"):
+        read_json_lines(path)
