@@ -54,7 +54,7 @@ TMPFS_SIZE = "64k"
 # What the tmpfs's filler takes: all but one 4 KiB page, where four records of about 0.9 KB fit.
 TMPFS_ROOM_FILLER = 64 * 1024 - 4096
 # The first of the two concurrent runs locates this many scans, so that the second starts while it runs.
-CONCURRENT_SCANS = 12
+CONCURRENT_SCANS = 40
 # The message column shows this many characters at most.
 MESSAGE_CHARS = 150
 

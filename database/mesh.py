@@ -78,7 +78,7 @@ def load_mesh(path: str | Path, scale: float = 1.0) -> trimesh.Trimesh:
 
 
 def check_origin(mesh: trimesh.Trimesh, source: str = "mesh") -> None:
-    """Raise `MeshError` if the model's origin lies farther outside its bounding box than `MAX_ORIGIN_OFFSET` diameters."""
+    """Raise `MeshError` if the origin lies farther outside the bounding box than `MAX_ORIGIN_OFFSET` diameters."""
     low, high = mesh.bounds
     diameter = float(np.linalg.norm(high - low))
     outside = float(np.linalg.norm(np.maximum(low, 0.0) + np.maximum(-high, 0.0)))  # origin to the box

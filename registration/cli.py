@@ -179,7 +179,8 @@ def show(scan_path, out, calibration_path, gt_path, no_gt, model):
               help="The thesis's x/z grid (axially symmetric parts), near-uniform SO(3), or auto.")
 @click.option("--symmetry", default="auto", show_default=True,
               help="auto (detect from the mesh), none, axial (continuous), or n for n-fold.")
-@click.option("--axis", default="0,0,1", show_default=True, type=AXIS, help="Symmetry axis in the model frame, for --symmetry.")
+@click.option("--axis", default="0,0,1", show_default=True, type=AXIS,
+              help="Symmetry axis in the model frame, for --symmetry.")
 @click.option("--scale", default=1.0, show_default=True, type=POSITIVE,
               help="Factor from the model's units to mm (1000 for metres).")
 @click.option("--occlusion/--no-occlusion", default=False, show_default=True,

@@ -85,11 +85,11 @@ class InputFile(click.Path):
 
 def _roi_order(values) -> str | None:
     x0, y0, x1, y1 = values
-    return None if x0 < x1 and y0 < y1 else "x0 < x1 and y0 < y1 are needed"
+    return None if x0 < x1 and y0 < y1 else "needs x0 < x1 and y0 < y1"
 
 
 def _not_zero(values) -> str | None:
-    return None if any(v != 0 for v in values) else "not all zero"
+    return None if any(v != 0 for v in values) else "must not be all zero"
 
 
 # Triangulation angle in degrees: the virtual scanner's rule, strictly between 0 and 90.

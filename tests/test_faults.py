@@ -298,7 +298,8 @@ def test_an_infinite_height_is_refused(tmp_path):
     ["build-db", "--axis", "0,nan,1"], ["simulate", "--angle", "nan"], ["simulate", "--noise", "nan"],
     ["simulate", "--seed=-1"], ["locate", "x.png", "--db", "db.npz", "--camera-angle", "nan", "--camera-side", "+y"],
     ["locate", "x.png", "--db", "db.npz", "--camera-angle", "95", "--camera-side", "+y"],
-    ["locate", "x.png", "--db", "db.npz", "--roi", "0,0,inf,10"], ["evaluate", "r.jsonl", "--gt", ".", "--confident", "nan"],
+    ["locate", "x.png", "--db", "db.npz", "--roi", "0,0,inf,10"],
+    ["evaluate", "r.jsonl", "--gt", ".", "--confident", "nan"],
 ])
 def test_every_numeric_option_is_checked_where_it_is_parsed(runner, tmp_path, monkeypatch, args):
     monkeypatch.chdir(tmp_path)
