@@ -78,6 +78,14 @@ def scan_paths(inputs: Iterable[str | Path]) -> list[Path]:
     return paths
 
 
+def _is_folder(path: Path) -> bool:
+    """Whether `path` is a folder; a name that cannot even be looked at (too long) is none."""
+    try:
+        return path.is_dir()
+    except OSError:
+        return False
+
+
 def _is_scan(path: Path) -> bool:
     name = path.name.lower()
     if any(name.endswith(suffix) for suffix in NOT_SCANS):
@@ -127,11 +135,12 @@ def failure_message(path: str | Path, exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     if isinstance(exc, MemoryError):
         return f"{path}: out of memory while locating ({text or 'MemoryError'})"
+    if isinstance(exc, OSError) and exc.strerror:
+        what = "list the folder" if _is_folder(Path(path)) else "read"
+        target = f" {exc.filename}" if exc.filename and str(exc.filename) != str(path) else ""
+        return f"{path}: cannot {what}{target} ({exc.strerror})"
     if str(path) in text or isinstance(exc, NAMED_ERRORS):
         return text
-    if isinstance(exc, OSError) and exc.strerror:
-        target = f" {exc.filename}" if exc.filename else ""
-        return f"{path}: cannot read{target} ({exc.strerror})"
     return f"{path}: locating failed: {text or type(exc).__name__} ({type(exc).__name__})"
 
 
@@ -142,6 +151,9 @@ def locate_one(path: Path, locator: Locator, calibration: Calibration | None = N
 
     identity = {}
     try:
+        if _is_folder(path):  # a folder named in the batch that could not be listed (see `scan_paths`)
+            list(path.iterdir())
+            raise ScanError(f"{path}: is a folder, not a scan")
         scan = read_scan(path, calibration)
         identity = scan_identity(path)
         result = locator.locate(scan)

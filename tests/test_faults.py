@@ -379,6 +379,25 @@ def test_an_unreadable_scan_named_on_the_command_line_is_its_own_error_record(ru
     assert second["status"] == "ok"
 
 
+def test_a_folder_that_cannot_be_listed_is_its_own_error_record(runner, work, tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_iterdir = Path.iterdir
+
+    def iterdir(self):
+        if self == locked:
+            raise PermissionError(13, "Permission denied", str(self))  # as chmod 000 does, but for root
+        return real_iterdir(self)
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    out = tmp_path / "r.jsonl"
+    result = runner.invoke(main, ["locate", str(locked), str(work / "scans" / "pile0000.png"),
+                                  "--db", str(work / "db.npz"), "-o", str(out)])
+    assert result.exit_code == 1, result.output
+    first, second = records(out)
+    assert first["error"] == f"{locked}: cannot list the folder (Permission denied)"
+    assert second["status"] == "ok"
+
+
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
 def test_a_fifo_as_calibration_or_scan_does_not_hang(runner, work, tmp_path):
     fifo, scan_fifo = tmp_path / "pipe.json", tmp_path / "pipe.png"
