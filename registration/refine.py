@@ -22,6 +22,7 @@ OMP_NUM_THREADS does not reach TBB; `open3d.utility.set_max_threads` does.
 from __future__ import annotations
 
 import math
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Iterator
@@ -173,16 +174,30 @@ def one_open3d_thread() -> Iterator[None]:
     """Run the block with Open3D limited to one thread, then give back the limit it had.
 
     Open3D's TBB reductions are not deterministic on several threads (see the module's
-    description); the limit is process-wide, so it is held only while ICP runs.
+    description); the limit is process-wide, so it is held only while ICP runs, and
+    given back when the last of the Python threads running ICP at once leaves.
     """
     import open3d as o3d
 
-    previous = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
+    global _icp_running, _limit_before
+    with _icp_lock:
+        if _icp_running == 0:
+            _limit_before = o3d.utility.get_max_threads()
+            o3d.utility.set_max_threads(1)
+        _icp_running += 1
     try:
         yield
     finally:
-        o3d.utility.set_max_threads(previous)
+        with _icp_lock:
+            _icp_running -= 1
+            if _icp_running == 0:
+                o3d.utility.set_max_threads(_limit_before)
+
+
+# Python threads inside `one_open3d_thread`, and Open3D's thread limit before the first entered.
+_icp_lock = threading.Lock()
+_icp_running = 0
+_limit_before = 0
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
