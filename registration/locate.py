@@ -23,7 +23,7 @@ from scanner.scan import Scan, ScanError, organized_points, pixel_coordinates
 from scanner.shadows import Camera, estimate_camera
 from scanner.spikes import SpikeConfig, remove_spikes
 
-from .metrics import rotation_error_deg
+from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
@@ -34,6 +34,11 @@ from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
 MIN_SOURCE_POINTS = 6
+# A turnover within this of a symmetry is that symmetry; a continuous one is sampled this often.
+TURNOVER_SAME_DEG = 1.0
+SYMMETRY_SAMPLES = 360
+# Vertices the ambiguity check measures a pose's difference at, at most.
+MAX_CHECK_POINTS = 500
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,14 @@ class LocateConfig:
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
+    check_ambiguity : bool
+        Whether a pick turned over about the part's own axes is tried too (`Locator.ambiguous`),
+        for a part not sampled as round (a part round about an axis shows its two ends
+        apart from any side: a bolt's head, a bushing's flange).
+    ambiguity_margin : float
+        ...and explains the scan as well when its confidence is within this of the pick's...
+    ambiguity_mm : float
+        ...and is another pose when some vertex lies farther than this from where the pick puts it.
     gripper : registration.grasp.Gripper or None
         With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
     pick_points : tuple of registration.grasp.PickPoint or None
@@ -90,6 +103,9 @@ class LocateConfig:
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
     floor_percentile: float = 0.5
+    check_ambiguity: bool = True
+    ambiguity_margin: float = 0.02
+    ambiguity_mm: float = 1.0
     gripper: "Gripper | None" = None
     pick_points: "tuple[PickPoint, ...] | None" = None
     grasp: "GraspConfig | None" = None
@@ -171,6 +187,23 @@ class ScanState:
         self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
 
 
+def turnovers(mesh, symmetry) -> np.ndarray | None:
+    """Half turns about the part's principal axes of inertia that are not among its symmetries, (n, 3, 3).
+
+    None where there is none: for a part round about an axis with a flip (a washer, a
+    dowel pin) every half turn is a symmetry or a turn about the axis.
+    """
+    from scipy.spatial.transform import Rotation
+
+    group = symmetry.rotations(SYMMETRY_SAMPLES)
+    found = []
+    for axis in np.asarray(mesh.principal_inertia_vectors, dtype=float):
+        turn = Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis)).as_matrix()
+        if min(rotation_error_deg(turn, g) for g in group) > TURNOVER_SAME_DEG:
+            found.append(turn)
+    return np.array(found) if found else None
+
+
 def thinnest_extent_mm(mesh) -> float:
     """The smallest side of the part's oriented bounding box: how far it stands up from what it lies on, at least."""
     return float(np.min(mesh.bounding_box_oriented.primitive.extents))
@@ -204,6 +237,10 @@ class Locator:
         self.model = PosedModel(mesh)
         self.symmetry = database.symmetry
         self.spin_period_deg = skipped_turn_deg(database.symmetry, database.mesh_symmetry)
+        # a part sampled as round shows its ends apart from any side (a bolt's head, a bushing's flange)
+        self.turnovers = turnovers(mesh, database.mesh_symmetry) \
+            if self.config.check_ambiguity and not database.symmetry.continuous else None
+        self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
 
     def locate(self, scan: Scan) -> LocateResult:
         """Find the parts to pick in `scan`, best first (see the module's description)."""
@@ -228,7 +265,10 @@ class Locator:
                 with timer("icp"):
                     found, found_accepted = self.refine_and_verify(state, candidate, hypotheses, grouping)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
-                    estimate, accepted = found, found_accepted
+                    estimate, accepted, explained = found, found_accepted, grouping
+            if accepted and self.turnovers is not None:
+                with timer("icp"):
+                    estimate.ambiguous = self.ambiguous(state, estimate, explained)
             # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
             if accepted and self.config.gripper is not None:
                 from .grasp import attach_grasp
@@ -362,8 +402,42 @@ class Locator:
         return organized_points(state.heights, state.calibration)[window][close]
 
     def doubtful(self, pick: PoseEstimate) -> bool:
-        """Whether something may lie on the pick: covered where seen, or shadowed by something higher."""
-        return pick.covered + pick.shadowed > self.config.verify.max_doubt
+        """Whether something may lie on the pick (covered where seen, or shadowed by something higher),
+        or its pose is ambiguous."""
+        return pick.covered + pick.shadowed > self.config.verify.max_doubt or pick.ambiguous
+
+    def ambiguous(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray) -> bool:
+        """Whether the pick turned over about one of the part's own axes, refined, explains the scan as well.
+
+        The scanner sees a part from above only: a view whose hidden side differs (a
+        U-channel on its side, opening left or right) cannot be told from the scan. Each
+        half turn about a principal axis of the part that is not one of its symmetries is
+        refined and verified like a hypothesis; if one is accepted, agrees with the scan
+        within `ambiguity_margin` of the pick's confidence, leaves no more of the segmented
+        part unexplained, and moves the part by more than `ambiguity_mm` (least over its
+        symmetries, at the farthest vertex), the pick is ambiguous.
+        """
+        own = unexplained_share(grouping, self.verdict(state, estimate.pose))
+        for turn in self.turnovers:
+            start = estimate.pose.copy()
+            start[:3, :3] = estimate.pose[:3, :3] @ turn
+            points = self.source_points(state, start)
+            if len(points) < MIN_SOURCE_POINTS:
+                continue
+            refined = self.refine(state, points, start)
+            verdict = self.verdict(state, refined.pose)
+            margin = self.config.ambiguity_margin
+            if (verdict.accepted and verdict.confidence >= estimate.confidence - margin
+                    and unexplained_share(grouping, verdict) <= own + margin
+                    and mssd(refined.pose, estimate.pose, self.check_points, self.database.mesh_symmetry)
+                    > self.config.ambiguity_mm):
+                return True
+        return False
+
+    def verdict(self, state: ScanState, pose: np.ndarray):
+        """The depth check of `pose` in this scan."""
+        return verify_pose(state.heights, self.model, pose, state.calibration, self.config.verify, state.camera,
+                           state.floor_mm)
 
     def rotation_distance(self, a: np.ndarray, b: np.ndarray) -> float:
         return rotation_error_deg(a, b, self.symmetry)

@@ -59,6 +59,10 @@ class PoseEstimate:
         which may lie on the part unseen.
     candidate_mask : ndarray or None
         The segmented pixels, for pictures.
+    ambiguous : bool
+        Another pose, turned over about one of the part's own axes, explains the scan as
+        well (a U-channel on its side shows the same flat wall whichever way it opens):
+        the part's position is known, its pose is not.
     grasp : registration.grasp.Grasp or None
         How the gripper picks it, where `LocateConfig.gripper` is given.
     no_grasp : str or None
@@ -78,6 +82,7 @@ class PoseEstimate:
     shadowed: float = 0.0
     candidate_mask: np.ndarray | None = field(default=None, repr=False)
     footprint: np.ndarray | None = field(default=None, repr=False)
+    ambiguous: bool = False
     grasp: object | None = None
     no_grasp: str | None = None
 
@@ -110,5 +115,6 @@ class PoseEstimate:
             "covered": round(float(self.covered), 4),
             "shadowed": round(float(self.shadowed), 4),
             "segmentation": int(self.segmentation),
+            "ambiguous": bool(self.ambiguous),
             "grasp": self.grasp.to_dict() if self.grasp is not None else None,
         }

@@ -88,3 +88,27 @@ def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
                            database.mesh_symmetry)
         right += match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM.get(name, RIGHT_MSSD_MM)
     assert right == 2
+
+
+@pytest.fixture(scope="module")
+def channel_locator():
+    channel = zoo_part("channel")
+    database = build_database(channel.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="channel")
+    return channel, Locator(database)
+
+
+@pytest.mark.parametrize("on_its_side, ambiguous", [(True, True), (False, False)])
+def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locator, on_its_side, ambiguous):
+    # on its side, the scanner sees one flat wall whichever way the channel opens; on its back, both walls
+    from registration.pose import PoseEstimate
+
+    channel, locator = channel_locator
+    rotation = Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix() if on_its_side else np.eye(3)
+    truth = lying_flat(channel, rotation=rotation)
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(4), name="channel")
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, truth)
+    assert verdict.accepted
+    estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
+    segment = verdict.agree
+    assert locator.ambiguous(state, estimate, segment) == ambiguous
