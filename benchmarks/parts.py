@@ -123,7 +123,7 @@ def judge(pick, truth: dict, database, bolt: bool) -> dict:
     return {"right": close and match.free, "wrong": not (loose and match.pickable), "free": match.free,
             "instance": match.instance, "mssd_mm": errors["mssd_mm"], "rough_mssd_mm": None,
             "translation_mm": errors["translation_mm"], "rotation_deg": errors["rotation_deg"],
-            "confidence": pick.confidence}
+            "confidence": pick.confidence, "ambiguous": pick.ambiguous}
 
 
 def evaluate(part, scene_set: SceneSet, count: int, seed: int, verbose: bool = False,
@@ -149,7 +149,8 @@ def evaluate(part, scene_set: SceneSet, count: int, seed: int, verbose: bool = F
         rows.append(row)
         if verbose and not row["right"]:
             detail = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()
-                      if k in ("instance", "free", "mssd_mm", "translation_mm", "rotation_deg", "confidence")}
+                      if k in ("instance", "free", "mssd_mm", "translation_mm", "rotation_deg", "confidence",
+                               "ambiguous")}
             print(f"  {part.name}/{scene_set.name}/{path.stem}: {'pick' if row['picked'] else 'no pick'} {detail}",
                   flush=True)
     return {"part": part.name, "set": scene_set.name, "rows": rows, "templates": len(database),
@@ -170,17 +171,19 @@ def summarize(rows: list[dict]) -> dict:
     return {"scans": len(rows), "right": sum(r["right"] for r in rows) / n, "wrong": sum(r["wrong"] for r in rows) / n,
             "none": sum(not r["picked"] for r in rows) / n,
             "free_picked": sum(r["picked"] for r in with_free) / max(len(with_free), 1),
+            "ambiguous": sum(r.get("ambiguous", False) for r in rows) / n,
             "median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90))}
 
 
 def table(results: list[dict]) -> str:
     lines = ["| part | scene set | templates | scans | right | confidently wrong | no pick | "
-             "scans with a free part that got a pick | median ms | p90 ms |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "first pick flagged ambiguous | scans with a free part that got a pick | median ms | p90 ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for result in results:
         s = summarize(result["rows"])
         lines.append(f"| {result['part']} | {result['set']} | {result['templates']} | {s['scans']} | {s['right']:.1%} | "
-                     f"{s['wrong']:.1%} | {s['none']:.1%} | {s['free_picked']:.1%} | {s['median_ms']:.0f} | "
+                     f"{s['wrong']:.1%} | {s['none']:.1%} | {s['ambiguous']:.1%} | {s['free_picked']:.1%} | "
+                     f"{s['median_ms']:.0f} | "
                      f"{s['p90_ms']:.0f} |")
     return "\n".join(lines)
 
