@@ -1,0 +1,114 @@
+"""Every zoo part through simulate -> build-db -> locate, and the regressions of parts other than the bolt."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from database.build import DatabaseConfig, build_database
+from registration.locate import Locator, unexplained_share
+from registration.match import match_pick
+from registration.verify import PosedModel, VerifyConfig, verify_pose
+from scanner.calibration import Calibration
+from scanner.ivc3d import IVC3DConfig
+from scanner.pile import Bin
+from scanner.scene import SceneConfig, scan_pile, simulate_piles
+from scanner.zoo import zoo_part
+
+FLOOR_MM = 10.0
+RIGHT_MSSD_MM = 1.0
+# ...within 1 mm at every vertex, except where the suite's coarse database leaves ICP a 7.5 deg start: the
+# benchmark (benchmarks/parts.py) holds every part to 1 mm at build-db's default step.
+COARSE_MSSD_MM = {"channel": 1.5, "bracket": 1.5, "plate": 1.5}
+SMALL_BIN = Bin((50.0, 50.0), (70.0, 70.0))
+SENSOR = IVC3DConfig(camera_side=-1, triangulation_angle_deg=25.0, noise_sigma_mm=0.06)
+# A coarse database keeps the suite fast; ICP brings the rough pose in from half a step.
+STEP_DEG = {"bolt": 10.0, "nut": 10.0, "dowel": 10.0, "bushing": 10.0, "washer": 10.0,
+            "channel": 15.0, "bracket": 15.0, "plate": 15.0}
+
+
+def lying_flat(part, x=50.0, y=50.0, rotation=None) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = np.eye(3) if rotation is None else rotation
+    lowest = (part.mesh.vertices @ pose[:3, :3].T)[:, 2].min()
+    pose[:3, 3] = (x, y, FLOOR_MM - lowest)
+    return pose
+
+
+@pytest.fixture(scope="module")
+def bracket():
+    return zoo_part("bracket")
+
+
+def test_a_bracket_leg_put_pointing_down_under_it_is_refused_by_the_floor(bracket):
+    # lying on its long leg, the short leg up: the scan cannot see under the long leg, where the
+    # short leg would be if the bracket were turned over about the long leg's axis
+    truth = lying_flat(bracket)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(1), name="bracket")
+    heights, calibration = scene.scan.heights, scene.scan.calibration
+    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
+    flipped = truth.copy()   # turned over about the long leg's axis, through the same origin
+    flipped[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    good = verify_pose(heights, model, truth, calibration, config, None, floor_mm=FLOOR_MM)
+    bad = verify_pose(heights, model, flipped, calibration, config, None, floor_mm=FLOOR_MM)
+    assert good.accepted and good.sunk_mm == 0.0
+    assert bad.sunk_mm > 10.0 and not bad.accepted
+    assert not verify_pose(heights, model, flipped, calibration, config, None).sunk_mm   # no floor, no refusal
+
+
+def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bracket):
+    truth = lying_flat(bracket)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(2), name="bracket")
+    heights, calibration = scene.scan.heights, scene.scan.calibration
+    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
+    from scipy import ndimage
+
+    footprint = np.isfinite(model.heights(truth, calibration))
+    segment = ndimage.binary_erosion(footprint, iterations=config.edge_px) & np.isfinite(heights)
+    shifted = truth.copy()
+    shifted[0, 3] += 6.0
+    good = unexplained_share(segment, verify_pose(heights, model, truth, calibration, config))
+    bad = unexplained_share(segment, verify_pose(heights, model, shifted, calibration, config))
+    assert good < 0.1 and bad > good + 0.2
+
+
+@pytest.mark.parametrize("name", list(STEP_DEG))
+def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
+    part = zoo_part(name)
+    calibration = Calibration()
+    config = SceneConfig(parts=4, bin=SMALL_BIN, sensor=SENSOR, calibration=calibration)
+    database = build_database(part.mesh, calibration, DatabaseConfig(step_deg=STEP_DEG[name]), part_name=name)
+    locator = Locator(database)
+    right = 0
+    for scene in simulate_piles(2, seed=300, config=config, part=part):
+        picks = locator.locate(scene.scan).picks
+        assert picks, f"{name}/{scene.name}: no pick"
+        match = match_pick(picks[0].pose, picks[0].rough_pose, scene.truth, database.mesh_vertices,
+                           database.mesh_symmetry)
+        right += match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM.get(name, RIGHT_MSSD_MM)
+    assert right == 2
+
+
+@pytest.fixture(scope="module")
+def channel_locator():
+    channel = zoo_part("channel")
+    database = build_database(channel.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="channel")
+    return channel, Locator(database)
+
+
+@pytest.mark.parametrize("on_its_side, ambiguous", [(True, True), (False, False)])
+def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locator, on_its_side, ambiguous):
+    # on its side, the scanner sees one flat wall whichever way the channel opens; on its back, both walls
+    from registration.pose import PoseEstimate
+
+    channel, locator = channel_locator
+    rotation = Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix() if on_its_side else np.eye(3)
+    truth = lying_flat(channel, rotation=rotation)
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(4), name="channel")
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, truth)
+    assert verdict.accepted
+    estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
+    segment = verdict.agree
+    assert locator.ambiguous(state, estimate, segment) == ambiguous
