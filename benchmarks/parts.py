@@ -90,6 +90,15 @@ def part_by_name(name: str):
     return zoo_part(name)
 
 
+def part_seed(seed: int, part_name: str, set_name: str) -> int:
+    """The first seed of a part's scene set: the same whichever parts and sets a run takes."""
+    from scanner.zoo import ZOO
+
+    names = [entry.build().name if name == "bolt" else name for name, entry in ZOO.items()]
+    i = names.index(part_name) if part_name in names else len(names)
+    return seed + 1000 * (10 * i + list(SCENE_SETS).index(set_name))
+
+
 def can_stand(part) -> bool:
     return part.symmetry.order != 1
 
@@ -207,13 +216,14 @@ def main(argv=None) -> int:
 
         parts = [part_by_name(name) for name in (args.parts.split(",") if args.parts else ZOO)]
     results = []
-    for i, part in enumerate(parts):
-        for j, name in enumerate(args.sets.split(",")):
+    for part in parts:
+        for name in args.sets.split(","):
             scene_set = SCENE_SETS[name]
             if scene_set.standing and not can_stand(part):
                 continue
             count = max(1, args.count // scene_set.parts) if scene_set.sequence else args.count
-            results.append(evaluate(part, scene_set, count, args.seed + 1000 * (10 * i + j), args.verbose, args.step))
+            results.append(evaluate(part, scene_set, count, part_seed(args.seed, part.name, name), args.verbose,
+                                    args.step))
             print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)
