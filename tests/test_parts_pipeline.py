@@ -112,3 +112,24 @@ def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locato
     estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
     segment = verdict.agree
     assert locator.ambiguous(state, estimate, segment) == ambiguous
+
+
+@pytest.mark.parametrize("shape", ["block", "cylinder"])
+def test_a_part_that_is_not_the_database_s_is_not_picked(shape):
+    # a 10 x 20 x 5 mm block (or an 8 x 16 mm cylinder) in a bolt database: the issue saw the block picked with
+    # confidence 0.89, the bolt's origin below the floor; whatever pose fits its top, the rest of the bolt
+    # would reach through the floor (refused) or be seen through
+    import trimesh
+
+    from scanner.parts import Part, Symmetry, bundled_bolt
+
+    mesh = trimesh.creation.box((10.0, 20.0, 5.0)) if shape == "block" else \
+        trimesh.creation.cylinder(radius=4.0, height=16.0, sections=48)
+    other = Part(shape, mesh, [mesh.copy()], Symmetry())
+    scene = scan_pile(other, lying_flat(other)[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR),
+                      np.random.default_rng(5), name=shape)
+    bolt = bundled_bolt()
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    result = Locator(database).locate(scene.scan)
+    assert not result.picks, [(p.confidence, p.pose[:3, 3]) for p in result.picks]
