@@ -74,11 +74,12 @@ class LocateConfig:
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
     check_ambiguity : bool
-        Whether a pick turned over about the part's own axes is tried too (`Locator.ambiguous`),
+        Whether a pick turned over about the part's own axes is tried too (`Locator.turn_over`),
         for a part not sampled as round (a part round about an axis shows its two ends
         apart from any side: a bolt's head, a bushing's flange).
     ambiguity_margin : float
-        ...and explains the scan as well when its confidence is within this of the pick's...
+        ...and replaces the pick when it explains the scan better by this (agreement less
+        contradictions, as hypotheses are ranked), or explains it as well when within this...
     ambiguity_mm : float
         ...and is another pose when some vertex lies farther than this from where the pick puts it.
     gripper : registration.grasp.Gripper or None
@@ -269,7 +270,7 @@ class Locator:
                     estimate, accepted, explained = found, found_accepted, grouping
             if accepted and self.turnovers is not None:
                 with timer("icp"):
-                    estimate.ambiguous = self.ambiguous(state, estimate, explained)
+                    estimate = self.turn_over(state, estimate, explained)
             # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
             if accepted and self.config.gripper is not None:
                 from .grasp import attach_grasp
@@ -407,18 +408,26 @@ class Locator:
         or its pose is ambiguous."""
         return pick.covered + pick.shadowed > self.config.verify.max_doubt or pick.ambiguous
 
-    def ambiguous(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray) -> bool:
-        """Whether the pick turned over about one of the part's own axes, refined, explains the scan as well.
+    def turn_over(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray) -> PoseEstimate:
+        """The pick, or the pick turned over about one of the part's own axes where that explains the scan better;
+        flagged ambiguous where a turned-over pose explains it as well.
 
-        The scanner sees a part from above only: a view whose hidden side differs (a
-        U-channel on its side, opening left or right) cannot be told from the scan. Each
-        half turn about a principal axis of the part that is not one of its symmetries is
-        refined and verified like a hypothesis; if one is accepted, agrees with the scan
-        within `ambiguity_margin` of the pick's confidence, leaves no more of the segmented
-        part unexplained, and moves the part by more than `ambiguity_mm` (least over its
-        symmetries, at the farthest vertex), the pick is ambiguous.
+        The scanner sees a part from above only, and NCC ranks views by their top: a plate
+        upside down, or a U-channel on its side opening left or right, shows nearly or
+        exactly the same top. Each half turn about a principal axis of the part that is
+        not one of its symmetries is refined and verified like a hypothesis, and judged as
+        hypotheses are (`refine_and_verify`'s key): one better by `ambiguity_margin`
+        replaces the pick; one as good (within the margin) that moves the part by more
+        than `ambiguity_mm` (least over its symmetries, at the farthest vertex) makes the
+        pick ambiguous.
         """
-        own = unexplained_share(grouping, self.verdict(state, estimate.pose))
+        margin = self.config.ambiguity_margin
+
+        def score(verdict) -> float:
+            return verdict.confidence - verdict.violated - unexplained_share(grouping, verdict)
+
+        best, best_score = estimate, score(self.verdict(state, estimate.pose))
+        rivals = []
         for turn in self.turnovers:
             start = estimate.pose.copy()
             start[:3, :3] = estimate.pose[:3, :3] @ turn
@@ -427,13 +436,19 @@ class Locator:
                 continue
             refined = self.refine(state, points, start)
             verdict = self.verdict(state, refined.pose)
-            margin = self.config.ambiguity_margin
-            if (verdict.accepted and verdict.confidence >= estimate.confidence - margin
-                    and unexplained_share(grouping, verdict) <= own + margin
-                    and mssd(refined.pose, estimate.pose, self.check_points, self.database.mesh_symmetry)
-                    > self.config.ambiguity_mm):
-                return True
-        return False
+            if not verdict.accepted:
+                continue
+            rivals.append((score(verdict), refined, verdict))
+            if score(verdict) > best_score + margin:
+                best = replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
+                               confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
+                               unobserved_dof=refined.unobserved, footprint=verdict.footprint)
+                best_score = score(verdict)
+        best.ambiguous = any(
+            abs(value - best_score) <= margin
+            and mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
+            for value, refined, _ in rivals)
+        return best
 
     def verdict(self, state: ScanState, pose: np.ndarray):
         """The depth check of `pose` in this scan."""

@@ -111,7 +111,28 @@ def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locato
     assert verdict.accepted
     estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
     segment = verdict.agree
-    assert locator.ambiguous(state, estimate, segment) == ambiguous
+    turned = locator.turn_over(state, estimate, segment)
+    assert turned.ambiguous == ambiguous
+    np.testing.assert_allclose(turned.pose, truth)   # the pick stays: nothing explains the scan better
+
+
+def test_a_pick_turned_over_that_explains_the_scan_better_replaces_it(channel_locator):
+    # a channel on its back, offered upside down (its walls where the scan shows its floor): turned over, it is right
+    from registration.pose import PoseEstimate
+
+    channel, locator = channel_locator
+    truth = lying_flat(channel)
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(6), name="channel")
+    state = locator.prepare(scene.scan)
+    upside_down = truth.copy()
+    upside_down[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    segment = locator.verdict(state, truth).agree
+    offered = PoseEstimate(upside_down, upside_down, 1.0, 1.0, 0.0, 0.5, 0)
+    turned = locator.turn_over(state, offered, segment)
+    from registration.metrics import mssd
+
+    assert mssd(turned.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+    assert turned.confidence > 0.9 and not turned.ambiguous
 
 
 @pytest.mark.parametrize("shape", ["block", "cylinder"])
