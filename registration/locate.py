@@ -243,6 +243,10 @@ class Locator:
         self.turnovers = turnovers(mesh, database.mesh_symmetry) \
             if self.config.check_ambiguity and not database.symmetry.continuous else None
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
+        # a flat face up leaves the turn about the vertical to its outline, within the sampling's half step
+        # (not for a part sampled as round: its turn about its axis is `best_spin`'s)
+        step = float(database.header.get("sampling", {}).get("step_deg", 5.0))
+        self.outline_turn_deg = 0.0 if database.symmetry.continuous else step / 2
 
     def locate(self, scan: Scan) -> LocateResult:
         """Find the parts to pick in `scan`, best first (see the module's description)."""
@@ -387,7 +391,8 @@ class Locator:
         if refined.unobserved:
             refined.pose = align_outline(refined.pose, refined.weak, state.heights,
                                          self.model.heights(refined.pose, state.calibration), state.calibration,
-                                         config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm)
+                                         config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm,
+                                         self.outline_turn_deg)
         return refined
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:

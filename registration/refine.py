@@ -44,6 +44,8 @@ OUTLINE_CAP_PX = 4
 OUTLINE_REFINE = 5
 # ...and a shift is taken only if it brings the outline this much closer (a fraction of the distance before).
 OUTLINE_GAIN = 0.8
+# Turns of a flat face's outline are tried this far apart.
+OUTLINE_TURN_STEP_DEG = 0.5
 
 
 @dataclass(frozen=True)
@@ -266,7 +268,8 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
 
 
 def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
-                  calibration, config: RefineConfig, edge_jump_mm: float, agree_mm: float) -> np.ndarray:
+                  calibration, config: RefineConfig, edge_jump_mm: float, agree_mm: float,
+                  turn_deg: float = 0.0) -> np.ndarray:
     """Slide the pose along the directions ICP could not observe until its outline lies on the scan's edges.
 
     A standing bolt's flat top tells ICP nothing about where it lies sideways, but its
@@ -287,6 +290,10 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     config : RefineConfig
     edge_jump_mm, agree_mm : float
         A height step that makes an edge; how close scan and model count as agreeing.
+    turn_deg : float
+        Where both horizontal directions are unobserved (a flat face up: a plate, a
+        bracket's leg), ICP cannot observe the turn about the vertical either; the
+        outline is then also turned, about its centre, within this (0: not turned).
     """
     from scipy import ndimage
 
@@ -309,19 +316,39 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     r, c = np.nonzero(border)
     basis, _ = np.linalg.qr(plane)                       # orthonormal horizontal directions (2, m)
     pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
-    def cost(grid: np.ndarray) -> np.ndarray:
+    x, y = c * calibration.x_pitch_mm, r * calibration.y_pitch_mm   # window mm
+    centre = np.array([x.mean(), y.mean()])
+
+    def cost(grid: np.ndarray, angle_deg: float = 0.0) -> np.ndarray:
+        cos, sin = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+        tx = centre[0] + cos * (x - centre[0]) - sin * (y - centre[1])
+        ty = centre[1] + sin * (x - centre[0]) + cos * (y - centre[1])
         shifts = grid @ basis.T                          # (S, 2): x, y in mm
-        at = [r[None] + shifts[:, 1:2] / calibration.y_pitch_mm, c[None] + shifts[:, 0:1] / calibration.x_pitch_mm]
+        at = [(ty[None] + shifts[:, 1:2]) / calibration.y_pitch_mm, (tx[None] + shifts[:, 0:1]) / calibration.x_pitch_mm]
         values = ndimage.map_coordinates(distance, [a.ravel() for a in at], order=1, mode="nearest")
         return np.minimum(values, OUTLINE_CAP_PX * pitch).reshape(len(grid), -1).mean(axis=1)
 
-    best = np.zeros(basis.shape[1])
-    for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
-        axes = [np.arange(-reach, reach + 1e-9, step)] * basis.shape[1]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, basis.shape[1]) + best
-        best = grid[int(np.argmin(cost(grid)))]
-    if cost(best[None])[0] > OUTLINE_GAIN * cost(np.zeros((1, basis.shape[1])))[0]:
+    def best_shift(angle_deg: float) -> tuple[np.ndarray, float]:
+        best = np.zeros(basis.shape[1])
+        for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
+            axes = [np.arange(-reach, reach + 1e-9, step)] * basis.shape[1]
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, basis.shape[1]) + best
+            best = grid[int(np.argmin(cost(grid, angle_deg)))]
+        return best, float(cost(best[None], angle_deg)[0])
+
+    angles = [0.0]
+    if turn_deg > 0 and basis.shape[1] == 2:
+        angles = list(np.arange(-turn_deg, turn_deg + 1e-9, OUTLINE_TURN_STEP_DEG))
+    found = [(best_shift(angle), angle) for angle in angles]
+    (best, value), angle = min(found, key=lambda item: (item[0][1], abs(item[1])))
+    if value > OUTLINE_GAIN * cost(np.zeros((1, basis.shape[1])))[0]:
         return pose  # not clearly better than where it was: noise, not an outline
     moved = pose.copy()
+    if angle:
+        turn = Rotation.from_euler("z", angle, degrees=True).as_matrix()
+        pivot = np.array([window[1].start * calibration.x_pitch_mm + centre[0],
+                          window[0].start * calibration.y_pitch_mm + centre[1], pose[2, 3]])
+        moved[:3, :3] = turn @ pose[:3, :3]
+        moved[:3, 3] = pivot + turn @ (pose[:3, 3] - pivot)
     moved[:2, 3] += basis @ best
     return moved
