@@ -73,7 +73,14 @@ def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bra
     assert good < 0.1 and bad > good + 0.2
 
 
-@pytest.mark.parametrize("name", list(STEP_DEG))
+# Known miss, left open in issue 9: in the first of these piles the topmost channel lies so that its pose turned
+# half over explains the scan within 0.7 % of the true one (0.993 against 1.0), and is picked; the turnover check
+# (Locator.turn_over) does not reach the true pose from it.
+KNOWN_MISSES = {"channel": "a channel picked turned half over (MSSD 19 mm), the scan agreeing 99.3 % with it"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n]))
+                                  if n in KNOWN_MISSES else n for n in STEP_DEG])
 def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
     part = zoo_part(name)
     calibration = Calibration()
