@@ -18,6 +18,10 @@ FULL = [
     ["accuracy.py", "--count", "50"],
     ["thesis_tests.py"],
     ["peers.py", "--scenes", "20"],
+    ["parts.py", "--count", "10"],
+    ["memory.py"],
+    ["faults.py"],
+    ["serve_load.py"],
 ]
 QUICK = [
     ["build_speed.py", "--repeats", "2"],
@@ -25,6 +29,10 @@ QUICK = [
     ["accuracy.py", "--count", "3"],
     ["thesis_tests.py", "--quick"],
     ["peers.py", "--quick"],
+    ["parts.py", "--count", "1", "--parts", "washer,nut", "--sets", "pile,rim"],
+    ["memory.py", "--scans", "1"],
+    ["faults.py"],
+    ["serve_load.py", "--requests", "8", "--scans", "2"],
 ]
 
 
