@@ -103,7 +103,9 @@ def main(argv=None) -> int:
     # Seeds 5000 on were the scenes binpick was developed against; 9000 on were held out until their misses
     # were studied and fixed, and 20000 on until the doubt threshold was last set (December 2026). The report
     # measures fresh ones.
-    parser.add_argument("--seed", type=int, default=40000)
+    # 40000 on were the fresh seeds of the report of 2026-12-14; 50000 on, of 2026-12-15 (before and after that
+    # session's changes, in the same session).
+    parser.add_argument("--seed", type=int, default=50000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")
     parser.add_argument("--verbose", action="store_true", help="print every scan that is not right")
