@@ -47,14 +47,20 @@ def test_a_bracket_leg_put_pointing_down_under_it_is_refused_by_the_floor(bracke
     truth = lying_flat(bracket)
     scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(1), name="bracket")
     heights, calibration = scene.scan.heights, scene.scan.calibration
-    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
-    flipped = truth.copy()   # turned over about the long leg's axis, through the same origin
+    # (the standing leg's top edge lies over this footprint: let "covered" not decide, only the floor)
+    model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5, max_covered=1.0)
+    flipped = truth.copy()   # turned over about the long leg's axis...
     flipped[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    # ...and lowered until its long leg's top face lies where the true one's does: from above, the same plate
+    true_top, flipped_top = model.heights(truth, calibration), model.heights(flipped, calibration)
+    leg = np.isfinite(true_top) & np.isfinite(flipped_top) & (true_top < FLOOR_MM + 3.0)
+    flipped[2, 3] += float(np.median(true_top[leg] - flipped_top[leg]))
     good = verify_pose(heights, model, truth, calibration, config, None, floor_mm=FLOOR_MM)
     bad = verify_pose(heights, model, flipped, calibration, config, None, floor_mm=FLOOR_MM)
     assert good.accepted and good.sunk_mm == 0.0
     assert bad.sunk_mm > 10.0 and not bad.accepted
-    assert not verify_pose(heights, model, flipped, calibration, config, None).sunk_mm   # no floor, no refusal
+    blind = verify_pose(heights, model, flipped, calibration, config, None)   # without the floor...
+    assert blind.sunk_mm == 0.0 and blind.accepted and blind.confidence > 0.9   # ...the scan cannot refute it
 
 
 def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bracket):
