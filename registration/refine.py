@@ -337,8 +337,9 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
         return best, float(cost(best[None], angle_deg)[0])
 
     angles = [0.0]
-    if turn_deg > 0 and basis.shape[1] == 2:
-        angles = list(np.arange(-turn_deg, turn_deg + 1e-9, OUTLINE_TURN_STEP_DEG))
+    if turn_deg > 0 and basis.shape[1] == 2:  # a grid through 0: no turn is the first candidate
+        steps = int(turn_deg // OUTLINE_TURN_STEP_DEG)
+        angles = list(np.arange(-steps, steps + 1) * OUTLINE_TURN_STEP_DEG)
     found = [(best_shift(angle), angle) for angle in angles]
     (best, value), angle = min(found, key=lambda item: (item[0][1], abs(item[1])))
     if value > OUTLINE_GAIN * cost(np.zeros((1, basis.shape[1])))[0]:

@@ -167,3 +167,25 @@ def test_a_part_that_is_not_the_database_s_is_not_picked(shape):
                               part_name=bolt.name)
     result = Locator(database).locate(scene.scan)
     assert not result.picks, [(p.confidence, p.pose[:3, 3]) for p in result.picks]
+
+
+@pytest.mark.parametrize("turned_deg", [0.0, 3.0])
+def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned_deg):
+    # a plate lying flat: ICP sees only horizontal faces and cannot observe the turn about the vertical
+    from registration.refine import RefineConfig, align_outline
+    from registration.metrics import rotation_error_deg
+
+    plate = zoo_part("plate")
+    truth = lying_flat(plate)
+    scene = scan_pile(plate, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(7), name="plate")
+    calibration = scene.scan.calibration
+    start = truth.copy()
+    start[:3, :3] = Rotation.from_euler("z", turned_deg, degrees=True).as_matrix() @ truth[:3, :3]
+    model = PosedModel(plate.mesh)
+    weak = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])   # both horizontal directions unobserved
+    aligned = align_outline(start, weak, scene.scan.heights, model.heights(start, calibration), calibration,
+                            RefineConfig(max_shift_mm=2.0), edge_jump_mm=1.5, agree_mm=0.5, turn_deg=4.5)
+    # a plate already turned right stays (the turns tried run through 0); one 3 deg off comes back to within
+    # the outline's resolution
+    assert rotation_error_deg(aligned, truth) < (0.2 if turned_deg == 0 else 0.75)
+    assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5
