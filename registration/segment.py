@@ -166,7 +166,7 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
         band = np.isfinite(rest) & (rest > top - config.top_band_mm)
         labels = label_regions(rest, band, config.edge_jump_mm)
         wide = [r.label for r in measure.regionprops(labels)
-                if _extent_mm(r, calibration) > config.max_top_extent_mm]
+                if _wider_than(r, calibration, config.max_top_extent_mm)]
         if not wide:
             break
         # the outline that edge dilation took from it goes too: a ring of floor left round a part makes edges
@@ -279,7 +279,7 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     # A fragment is neither smaller than the smallest feature nor larger than a whole part (the floor).
     regions = [r for r in measure.regionprops(labels)
                if config.fragment_area_px <= r.area <= config.max_area_px
-               and _extent_mm(r, calibration) <= config.max_top_extent_mm]
+               and not _wider_than(r, calibration, config.max_top_extent_mm)]
     if not regions:
         return []
     means = {r.label: float(np.nanmean(heights[tuple(r.coords.T)])) - cut_mm for r in regions}
@@ -406,9 +406,19 @@ def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: Segme
     return mask
 
 
+def _wider_than(region, calibration: Calibration, limit_mm: float) -> bool:
+    """Whether a label's largest extent (its Feret diameter) exceeds `limit_mm`.
+
+    The bounding box's diagonal bounds the Feret diameter from above and decides most
+    labels without a convex hull; it alone would be up to 1.4 times a compact part's
+    diameter when the part is turned 45 degrees.
+    """
+    return _bbox_diagonal_mm(region.bbox, calibration) > limit_mm and _extent_mm(region, calibration) > limit_mm
+
+
 def _extent_mm(region, calibration: Calibration) -> float:
     """A label's largest extent in mm (its Feret diameter), which no part seen from above has larger than its
-    diameter; the bounding box's diagonal would be up to 1.4 times that for a compact part turned 45 degrees."""
+    diameter."""
     diagonal = _bbox_diagonal_mm(region.bbox, calibration)
     points = region.coords * np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
     if len(points) < 3:
