@@ -210,6 +210,13 @@ def thinnest_extent_mm(mesh) -> float:
     return float(np.min(mesh.bounding_box_oriented.primitive.extents))
 
 
+def explanation_score(verdict, grouping: np.ndarray) -> float:
+    """How well a posed model explains the scan: agreement less contradictions, the scan below the model and
+    the pixels of the segmented part (`grouping`) it leaves unexplained (a bracket flipped end for end puts its
+    hole where the scan shows its plate)."""
+    return verdict.confidence - verdict.violated - unexplained_share(grouping, verdict)
+
+
 def unexplained_share(grouping: np.ndarray, verdict) -> float:
     """Fraction of the segmented pixels `grouping` where the posed model does not agree with the scan."""
     total = int(grouping.sum())
@@ -269,12 +276,13 @@ class Locator:
                 with timer("ncc"):
                     hypotheses = self.rough(state, grouping)
                 with timer("icp"):
-                    found, found_accepted = self.refine_and_verify(state, candidate, hypotheses, grouping)
+                    found, found_accepted, found_score = self.refine_and_verify(state, candidate, hypotheses,
+                                                                                grouping)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
-                    estimate, accepted, explained = found, found_accepted, grouping
+                    estimate, accepted, explained, score = found, found_accepted, grouping, found_score
             if accepted and self.turnovers is not None:
                 with timer("icp"):
-                    estimate = self.turn_over(state, estimate, explained)
+                    estimate = self.turn_over(state, estimate, explained, score)
             # -- the grasp (issue 12): a part the gripper cannot reach is no pick, and the next part is tried
             if accepted and self.config.gripper is not None:
                 from .grasp import attach_grasp
@@ -337,13 +345,11 @@ class Locator:
                            distance=self.rotation_distance)
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
-                          grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool]:
+                          grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool, float]:
         """Refine the hypotheses and keep the one the scan agrees with best.
 
-        Best is accepted first, then the most agreement less the contradictions: the
-        scan below the model, and the pixels of the segmented part (`grouping`) that the
-        posed model leaves unexplained (a bracket flipped end for end puts its hole
-        where the scan shows its plate).
+        Best is accepted first, then the highest `explanation_score`, then the least ICP
+        residual. Returns the best estimate, whether it is accepted, and its score.
         """
         grouping = candidate.mask if grouping is None else grouping
         best, best_key = None, None
@@ -352,19 +358,19 @@ class Locator:
             if len(points) < MIN_SOURCE_POINTS:
                 continue
             refined = self.refine(state, points, hypothesis.pose)
-            verdict = verify_pose(state.heights, self.model, refined.pose, state.calibration, self.config.verify,
-                                  state.camera, state.floor_mm)
+            verdict = self.verdict(state, refined.pose)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
                                     verdict.footprint)
-            key = (verdict.accepted, verdict.confidence - verdict.violated - unexplained_share(grouping, verdict),
-                   -refined.rmse_mm)
+            key = (verdict.accepted, explanation_score(verdict, grouping), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
                 break  # the scan agrees with it so well that no other hypothesis can do better
-        return best, bool(best_key and best_key[0])
+        if best_key is None:
+            return None, False, -np.inf
+        return best, bool(best_key[0]), best_key[1]
 
     def refine(self, state: ScanState, points: np.ndarray, rough_pose: np.ndarray):
         """ICP from the rough pose, with the turn about the axis the sampling skipped, and the outline.
@@ -413,7 +419,8 @@ class Locator:
         or its pose is ambiguous."""
         return pick.covered + pick.shadowed > self.config.verify.max_doubt or pick.ambiguous
 
-    def turn_over(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray) -> PoseEstimate:
+    def turn_over(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray,
+                  score: float) -> PoseEstimate:
         """The pick, or the pick turned over about one of the part's own axes where that explains the scan better;
         flagged ambiguous where a turned-over pose explains it as well.
 
@@ -421,17 +428,13 @@ class Locator:
         upside down, or a U-channel on its side opening left or right, shows nearly or
         exactly the same top. Each half turn about a principal axis of the part that is
         not one of its symmetries is refined and verified like a hypothesis, and judged as
-        hypotheses are (`refine_and_verify`'s key): one better by `ambiguity_margin`
+        hypotheses are (`explanation_score`; the pick's own is `score`): one better by `ambiguity_margin`
         replaces the pick; one as good (within the margin) that moves the part by more
         than `ambiguity_mm` (least over its symmetries, at the farthest vertex) makes the
         pick ambiguous.
         """
         margin = self.config.ambiguity_margin
-
-        def score(verdict) -> float:
-            return verdict.confidence - verdict.violated - unexplained_share(grouping, verdict)
-
-        best, best_score = estimate, score(self.verdict(state, estimate.pose))
+        best, best_score = estimate, score
         rivals = []
         for turn in self.turnovers:
             start = estimate.pose.copy()
@@ -443,12 +446,13 @@ class Locator:
             verdict = self.verdict(state, refined.pose)
             if not verdict.accepted:
                 continue
-            rivals.append((score(verdict), refined, verdict))
-            if score(verdict) > best_score + margin:
+            value = explanation_score(verdict, grouping)
+            rivals.append((value, refined, verdict))
+            if value > best_score + margin:
                 best = replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
                                confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
                                unobserved_dof=refined.unobserved, footprint=verdict.footprint)
-                best_score = score(verdict)
+                best_score = value
         best.ambiguous = any(
             abs(value - best_score) <= margin
             and mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm

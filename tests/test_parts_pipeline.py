@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from database.build import DatabaseConfig, build_database
-from registration.locate import Locator, unexplained_share
+from registration.locate import Locator, explanation_score, unexplained_share
 from registration.match import match_pick
 from registration.verify import PosedModel, VerifyConfig, verify_pose
 from scanner.calibration import Calibration
@@ -124,7 +124,7 @@ def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locato
     assert verdict.accepted
     estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
     segment = verdict.agree
-    turned = locator.turn_over(state, estimate, segment)
+    turned = locator.turn_over(state, estimate, segment, explanation_score(verdict, segment))
     assert turned.ambiguous == ambiguous
     np.testing.assert_allclose(turned.pose, truth)   # the pick stays: nothing explains the scan better
 
@@ -141,7 +141,8 @@ def test_a_pick_turned_over_that_explains_the_scan_better_replaces_it(channel_lo
     upside_down[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
     segment = locator.verdict(state, truth).agree
     offered = PoseEstimate(upside_down, upside_down, 1.0, 1.0, 0.0, 0.5, 0)
-    turned = locator.turn_over(state, offered, segment)
+    turned = locator.turn_over(state, offered, segment,
+                               explanation_score(locator.verdict(state, upside_down), segment))
     from registration.metrics import mssd
 
     assert mssd(turned.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
