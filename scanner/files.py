@@ -116,8 +116,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
     handle = temporary = None
     try:
         _make_parent(path)
-        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-        os.chmod(temporary, _FILE_MODE & ~_umask())  # mkstemp makes it private; a written file is as any other
+        descriptor, temporary = _temporary_beside(path, f".{path.name}.", ".part")
         handle = os.fdopen(descriptor, mode, **({"encoding": "utf-8"} if mode == "w" else {}))
         yield handle
         handle.flush()
@@ -145,6 +144,13 @@ def atomic_output(path: str | os.PathLike, mode: str = "wb") -> Iterator:
 _FILE_MODE = 0o666
 
 
+def _temporary_beside(path: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """A new temporary file in `path`'s folder, with the permissions any written file gets (mkstemp's are private)."""
+    descriptor, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=path.parent)
+    os.chmod(name, _FILE_MODE & ~_umask())
+    return descriptor, name
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -157,7 +163,7 @@ def _special_output(path: Path, mode: str) -> Iterator:
         with path.open(mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
             yield handle
     except OSError as exc:
-        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+        raise OutputError(f"{path}: cannot write ({_cause(exc)})") from None
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
@@ -193,7 +199,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     temporary = None
     try:
         _make_parent(path)
-        descriptor, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent)
+        descriptor, name = _temporary_beside(path, f".{path.stem}.", f".part{path.suffix}")
         os.close(descriptor)
         temporary = Path(name)
         yield temporary
@@ -206,7 +212,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     except OutputError:
         raise
     except OSError as exc:
-        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+        raise OutputError(f"{path}: cannot write ({_cause(exc)})") from None
     finally:
         if temporary is not None:
             try:
@@ -227,7 +233,7 @@ def require_regular_file(path: str | os.PathLike, what: str = "file") -> Path:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: {what} not found") from None
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+        raise ValueError(f"{path}: cannot read the {what} ({_cause(exc)})") from None
     if stat.S_ISDIR(mode):
         raise ValueError(f"{path}: is a folder, not a {what}")
     if not stat.S_ISREG(mode):
@@ -261,7 +267,7 @@ class JsonLinesWriter:
         try:
             descriptor = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
         except OSError as exc:
-            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+            raise OutputError(f"{self.path}: cannot write ({_cause(exc)})") from None
         self._regular = stat.S_ISREG(os.fstat(descriptor).st_mode)
         if self._regular:
             try:
@@ -271,7 +277,7 @@ class JsonLinesWriter:
                 if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise OutputError(f"{self.path}: another binpick run is writing this file; "
                                       "wait for it or choose another output") from None
-                raise OutputError(f"{self.path}: cannot lock ({exc.strerror or exc})") from None
+                raise OutputError(f"{self.path}: cannot lock ({_cause(exc)})") from None
             os.ftruncate(descriptor, 0)
         self._descriptor = descriptor
         self._size = 0
@@ -287,7 +293,7 @@ class JsonLinesWriter:
                 written += os.write(self._descriptor, data[written:])
         except OSError as exc:
             self._cut_back()
-            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc}); "
+            raise OutputError(f"{self.path}: cannot write ({_cause(exc)}); "
                               f"the {self.lines} record(s) before are intact") from None
         self._size += len(data)
         self.lines += 1
@@ -308,7 +314,7 @@ class JsonLinesWriter:
             if self._regular:
                 os.fsync(descriptor)
         except OSError as exc:
-            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+            raise OutputError(f"{self.path}: cannot write ({_cause(exc)})") from None
         finally:
             os.close(descriptor)  # closing releases the lock
 

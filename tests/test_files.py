@@ -109,3 +109,13 @@ def test_json_lines_are_whole_and_a_second_writer_is_refused(tmp_path):
     path.write_text('{"scan": "a"}\n[1]\n')
     with pytest.raises(ValueError, match="line 2 is not a JSON object"):
         read_json_lines(path)
+
+
+def test_a_file_written_by_name_has_the_usual_permissions_too(tmp_path):
+    from scanner.files import atomic_path
+
+    with atomic_path(tmp_path / "cloud.ply") as temporary:
+        temporary.write_text("ply\n")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "cloud.ply").stat().st_mode & 0o777 == 0o666 & ~mask
