@@ -10,6 +10,9 @@ One ``.npz`` file (an uncompressed zip of ``.npy`` arrays) holds, for K template
 - ``origin_px`` (K, 2): (row, col) where the model origin projects; ``origin_z`` (K,):
   its height above the template's base plane (see `database.render`);
 - ``mesh_vertices``, ``mesh_faces``: the part itself, for refinement;
+- ``tree_parent``, ``tree_medoid``: the tree of the templates' views the rough search descends
+  (`database.tree.ViewTree`); a file written before the tree has none, and gets it when loaded
+  by the search;
 - ``header``: a JSON string with the format version, the mesh's SHA-256, the
   calibration, the sampling parameters, the symmetry, and a SHA-256 over the header
   and every array, so that a file edited after it was written (its arrays, or its
@@ -42,9 +45,16 @@ from scanner.calibration import Calibration, CalibrationError
 from scanner.files import atomic_output
 from scanner.parts import Symmetry
 
+from .tree import ViewTree
+
 FORMAT_VERSION = 2
 TEMPLATE_ARRAYS = ("boxes", "areas", "bits", "heights")
 ARRAYS = ("rotations", *TEMPLATE_ARRAYS, "origin_px", "origin_z", "mesh_vertices", "mesh_faces")
+# The view tree's arrays (`ViewTree.parent`, `ViewTree.medoid`): in every file written since, not in older ones.
+# Their SHA-256 is in the header (under TREE_KEY), which the file's checksum covers: a binpick from before
+# the tree reads these files, and its checksum, as it did.
+TREE_ARRAYS = ("tree_parent", "tree_medoid")
+TREE_KEY = "view_tree"
 # Arrays memory-mapped at load (where stored uncompressed); the others are small and read.
 MAPPED_ARRAYS = ("bits", "heights")
 # Keys every header must have (besides the checksum), with what they are.
@@ -313,6 +323,9 @@ class TemplateDatabase:
     header : dict
         Everything else: ``mesh_sha256``, ``part``, ``sampling``, ``symmetry`` (assumed by
         the sampling), ``mesh_symmetry`` (the mesh's own), ``occlusion``.
+    tree : ViewTree or None
+        The templates grouped by how alike their views are (`database.tree`); None for a
+        file written before it (`view_tree` builds it then).
     """
 
     rotations: np.ndarray
@@ -324,6 +337,7 @@ class TemplateDatabase:
     calibration: Calibration
     header: dict = field(default_factory=dict)
     source: str = "<database>"
+    tree: ViewTree | None = None
 
     @classmethod
     def from_dense(cls, rotations, depth, mask, origin_px, origin_z, mesh_vertices, mesh_faces,
@@ -372,6 +386,14 @@ class TemplateDatabase:
     def part_diameter_mm(self) -> float:
         return 2.0 * float(np.linalg.norm(self.mesh_vertices, axis=1).max())
 
+    def view_tree(self) -> ViewTree:
+        """The tree of the templates' views: the stored one, else built now (once) and kept."""
+        if self.tree is None:
+            from .tree import build_view_tree, view_features
+
+            self.tree = build_view_tree(view_features(self.templates))
+        return self.tree
+
     def search_bytes(self, coarse_factor: int = SEARCH_COARSE_FACTOR) -> int:
         """Bytes of the flattened templates the rough search builds from this database."""
         return search_index_bytes(len(self), self.template_shape, coarse_factor)
@@ -414,8 +436,9 @@ class TemplateDatabase:
                 missing = [name for name in ARRAYS if name not in members]
                 if missing:
                     raise DatabaseError(f"{path}: database lacks the array {missing[0]!r}")
+                stored = ARRAYS + tuple(name for name in TREE_ARRAYS if name in members)
                 arrays = {name: _open_member(path, archive, members[name], name in MAPPED_ARRAYS)
-                          for name in ARRAYS}
+                          for name in stored}
         except DatabaseError:
             raise
         except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError) as exc:
@@ -434,18 +457,31 @@ class TemplateDatabase:
         templates = CompactTemplates(shape, z_step, *(arrays.pop(name) for name in TEMPLATE_ARRAYS))
         templates.check(str(path))
         templates.release()  # the checksum read every page: give them back until the search reads them
-        database = cls(templates=templates, **arrays, calibration=calibration, header=header, source=str(path))
+        tree = read_tree(path, header.pop(TREE_KEY, None), [arrays.pop(name, None) for name in TREE_ARRAYS])
+        database = cls(templates=templates, **arrays, calibration=calibration, header=header, source=str(path),
+                       tree=tree)
         database._check_shapes()
+        if tree is not None:
+            if tree.templates != len(database):
+                raise DatabaseError(f"{path}: the view tree has {tree.templates} templates, the database "
+                                    f"{len(database)}; rebuild it")
+            tree.check(str(path))
         return database
 
     def _file_header(self) -> dict:
-        return dict(self.header, format_version=FORMAT_VERSION, calibration=self.calibration.to_dict(),
-                    template_shape=list(self.template_shape), z_step_mm=self.templates.z_step_mm)
+        header = dict(self.header, format_version=FORMAT_VERSION, calibration=self.calibration.to_dict(),
+                      template_shape=list(self.template_shape), z_step_mm=self.templates.z_step_mm)
+        if self.tree is not None:
+            header[TREE_KEY] = {"sha256": tree_sha256(self.tree), "inner_nodes": len(self.tree.medoid),
+                                "depth": self.tree.depth()}
+        return header
 
     def _arrays(self) -> dict[str, np.ndarray]:
         arrays = {name: getattr(self.templates, name) for name in TEMPLATE_ARRAYS}
         arrays.update({name: getattr(self, name) for name in ARRAYS if name not in TEMPLATE_ARRAYS})
-        return {name: np.ascontiguousarray(arrays[name]) for name in ARRAYS}
+        if self.tree is not None:
+            arrays.update(tree_parent=self.tree.parent, tree_medoid=self.tree.medoid)
+        return {name: np.ascontiguousarray(array) for name, array in arrays.items()}
 
     def _check_shapes(self) -> None:
         k = len(self.templates)
@@ -479,6 +515,30 @@ def read_header(path: Path, value: np.ndarray) -> dict:
     if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(s, int) and s > 0 for s in shape)):
         raise DatabaseError(f"{path}: the database header's 'template_shape' is not two pixel counts; rebuild it")
     return header
+
+
+def tree_sha256(tree: ViewTree) -> str:
+    """SHA-256 over the view tree's arrays."""
+    digest = hashlib.sha256()
+    for name, array in zip(TREE_ARRAYS, (tree.parent, tree.medoid)):
+        array = np.ascontiguousarray(array, dtype=np.int32)
+        digest.update(f"{name}:{array.shape}".encode())
+        digest.update(memoryview(array.reshape(-1).view(np.uint8)))
+    return digest.hexdigest()
+
+
+def read_tree(path: Path, entry, arrays: list) -> ViewTree | None:
+    """The stored view tree, checked against its checksum in the header; None for a file without one."""
+    if entry is None and all(array is None for array in arrays):
+        return None
+    if entry is None or any(array is None for array in arrays) or not isinstance(entry, dict):
+        raise DatabaseError(f"{path}: the view tree is incomplete (arrays {', '.join(TREE_ARRAYS)} and the header's "
+                            f"{TREE_KEY!r} go together); rebuild it")
+    tree = ViewTree(*(np.asarray(array, dtype=np.int32) for array in arrays))
+    if tree_sha256(tree) != entry.get("sha256"):
+        raise DatabaseError(f"{path}: the view tree does not match its checksum (the file was changed after it "
+                            "was written); rebuild it")
+    return tree
 
 
 def database_sha256(header: dict, arrays: dict[str, np.ndarray]) -> str:
