@@ -23,7 +23,6 @@ from .render import TemplateGrid
 from .revolve import surface_of_revolution
 from .sampling import detect_symmetry, grid_rotations, so3_rotations
 from .store import TemplateDatabase
-from .tree import build_view_tree, view_features
 
 log = logging.getLogger(__name__)
 
@@ -125,11 +124,9 @@ def build_database(mesh, calibration: Calibration | None = None, config: Databas
         "template_mesh": template_mesh,
     }
     origin_px = np.tile(np.array(grid.centre_px, dtype=float), (len(rotations), 1))
-    log.info("grouping %d views into the search's tree", len(rotations))
-    tree = build_view_tree(view_features(templates))
     return TemplateDatabase(rotations, templates, origin_px, origin_z,
                             np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64),
-                            calibration, header, tree=tree)
+                            calibration, header)
 
 
 def choose_symmetry(mesh, mesh_symmetry: Symmetry, calibration: Calibration,

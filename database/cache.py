@@ -45,11 +45,7 @@ def cached_database(mesh, calibration: Calibration, config: DatabaseConfig, part
     path = folder / f"{part_name}-{cache_key(mesh, calibration, config)}.npz"
     if path.exists():
         try:
-            database = TemplateDatabase.load(path)
-            if database.tree is None:  # cached before the view tree: add it, once
-                database.view_tree()
-                database.save(path)
-            return database, True
+            return TemplateDatabase.load(path), True
         except DatabaseError as exc:  # stale or damaged: build it again
             log.warning("rebuilding the cached database: %s", exc)
     database = build_database(mesh, calibration, config, part_name=part_name, progress=progress)

@@ -10,9 +10,8 @@ One ``.npz`` file (an uncompressed zip of ``.npy`` arrays) holds, for K template
 - ``origin_px`` (K, 2): (row, col) where the model origin projects; ``origin_z`` (K,):
   its height above the template's base plane (see `database.render`);
 - ``mesh_vertices``, ``mesh_faces``: the part itself, for refinement;
-- ``tree_parent``, ``tree_medoid``: the tree of the templates' views the rough search descends
-  (`database.tree.ViewTree`); a file written before the tree has none, and gets it when loaded
-  by the search;
+- ``tree_parent``, ``tree_medoid``, optional: the tree of the templates' views that the rough
+  search's ``search="tree"`` descends (`database.tree.ViewTree`), where it was built before saving;
 - ``header``: a JSON string with the format version, the mesh's SHA-256, the
   calibration, the sampling parameters, the symmetry, and a SHA-256 over the header
   and every array, so that a file edited after it was written (its arrays, or its
@@ -324,8 +323,8 @@ class TemplateDatabase:
         Everything else: ``mesh_sha256``, ``part``, ``sampling``, ``symmetry`` (assumed by
         the sampling), ``mesh_symmetry`` (the mesh's own), ``occlusion``.
     tree : ViewTree or None
-        The templates grouped by how alike their views are (`database.tree`); None for a
-        file written before it (`view_tree` builds it then).
+        The templates grouped by how alike their views are (`database.tree`), once built
+        (`view_tree`) or read from the file.
     """
 
     rotations: np.ndarray

@@ -13,8 +13,17 @@ than `branching` templates. Views are compared as the search compares them, by t
 heights over their footprints with the mean height taken out, and by the footprints
 themselves (`view_features`), pooled to a small grid so that views a pixel apart at full
 resolution fall together. Each inner node is shown by its medoid, the member template
-nearest the group's mean. The tree is built once with the database and stored in it
-(`ViewTree.parent`, `ViewTree.medoid`); `registration.rough.tree_search` descends it.
+nearest the group's mean. `TemplateDatabase.view_tree` builds it once (seconds for tens of
+thousands of templates) and `TemplateDatabase.save` stores it (`ViewTree.parent`,
+`ViewTree.medoid`); `registration.rough.tree_search` descends it.
+
+Measured (benchmarks/locate_speed.py): with the depth error the search ranks by, the
+views of a part without symmetry at the steps its budget allows (10.5 deg for the
+bracket) differ too much from one another for one view to stand for a group: a node's
+medoid scores 2-15 times worse than its best template, or fails the overlap test, and
+the descent misses the best template in most searches. `tree_search` is therefore not
+the default; a coarse score that varies slowly with the view (a plane fitted out of the
+height differences, a tolerance on the outline) is what it needs first.
 """
 
 from __future__ import annotations

@@ -13,11 +13,17 @@ counts too. The masked sums behind NCC give the depth error as well.
 
 The search is coarse to fine, and only where the candidate can be:
 
-1. `coarse_search`: every template, pooled by `coarse_factor`, at every shift that
-   keeps its centre within `search_mm` of the candidate's centre, in a few matrix
-   products over a block of templates and every shift at once; the blocks are as
-   large as a share of the machine's memory allows, and give the same answer
-   whatever their size (`exact_product`);
+1. `tree_search`: templates pooled by `coarse_factor`, at shifts that keep their
+   centre within `search_mm` of the candidate's centre, found by descending the
+   database's tree of views (`database.tree`, after Ulrich, Wiedemann & Steger 2012):
+   the nodes of its first wide level, each shown by one template, are scored at every
+   other shift; the best branches, and those close to the best, are opened, their
+   children scored around their parent's best shift, and so on down to the templates.
+   Its cost grows with the depth of the tree, the log of the number of templates.
+   `coarse_search` scores every template at every shift instead (``search="exhaustive"``),
+   in a few matrix products over a block of templates and every shift at once; the
+   blocks are as large as a share of the machine's memory allows, and give the same
+   answer whatever their size (`exact_product`);
 2. `fine_search`: the best `refine_count` templates at full resolution around their
    coarse placement, each residual truncated at `robust_mm` (`truncated_depth_error`),
    with a sub-pixel peak;
@@ -36,6 +42,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 from database.store import (SEARCH_BLOCK_BYTES_MAX, CompactTemplates, DatabaseError, TemplateDatabase, format_bytes,
@@ -93,6 +100,22 @@ class RoughConfig:
         At full resolution a pixel's height residual counts at most this much.
     min_iou : float
         A placement must overlap the candidate at least this much (intersection over union).
+    search : "exhaustive" or "tree"
+        Step 1 over every template (`coarse_search`), or by descending the view tree
+        (`tree_search`; not the default: on the zoo's parts it misses the best template in
+        most searches, see benchmarks/results/locate_speed.md).
+    tree_start_nodes : int
+        The tree search starts from its first level with at least this many nodes...
+    tree_start_stride : int
+        ...scored at every this-many-th shift of the coarse grid (their children look around it);
+    tree_beam : int
+        ...and opens the best this many branches of each level...
+    tree_margin : float
+        ...and those whose depth error is within this share of the best's,
+    tree_beam_max : int
+        ...up to this many.
+    tree_reach_steps : int
+        A child is scored at shifts up to this many coarse steps from its parent's best.
     block_templates : int or None
         Templates the coarse search scores at once; None: as many as fit in
         `search_block_bytes` (the answer is the same whatever the block).
@@ -109,6 +132,13 @@ class RoughConfig:
     distinct_deg: float = 10.0
     robust_mm: float = 2.0
     min_iou: float = 0.25
+    search: str = "exhaustive"
+    tree_start_nodes: int = 64
+    tree_start_stride: int = 2
+    tree_beam: int = 12
+    tree_margin: float = 0.25
+    tree_beam_max: int = 32
+    tree_reach_steps: int = 1
     block_templates: int | None = None
     memory_limit_bytes: int | None = None
 
@@ -408,11 +438,16 @@ class TemplateIndex:
     edge_px: int = 1
     view: np.ndarray | None = None
     pixels: TemplatePixels | StoredFootprints | None = None
+    tree: "SearchTree | None" = None
 
     @classmethod
     def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1,
-              memory_limit_bytes: int | None = None) -> "TemplateIndex":
-        """Pool and flatten every template; refuse (`DatabaseError`) a database whose index would not fit."""
+              memory_limit_bytes: int | None = None, start_nodes: int | None = None) -> "TemplateIndex":
+        """Pool and flatten every template; refuse (`DatabaseError`) a database whose index would not fit.
+
+        With `start_nodes`, the view tree is made ready for `tree_search` (built if the
+        database has none stored).
+        """
         check_search_memory(database, factor, memory_limit_bytes)
         h, w = database.template_shape
         coarse_shape = (h // factor, w // factor)
@@ -425,8 +460,56 @@ class TemplateIndex:
             outline[first:first + len(depth)] = chunk.outline
             database.templates.release()  # read once: the fine search pages in the few templates it needs
         coarse = TemplateStack(weights, weights[:2], outline, outline.sum(axis=1))
+        tree = None if start_nodes is None else SearchTree.of(database.view_tree(), coarse, start_nodes)
         return cls(database, factor, coarse, coarse_shape, edge_px, view_ids(database),
-                   StoredFootprints(database.templates, edge_px))
+                   StoredFootprints(database.templates, edge_px), tree)
+
+
+@dataclass(frozen=True)
+class SearchTree:
+    """The database's view tree (`database.tree.ViewTree`) as `tree_search` descends it.
+
+    Attributes
+    ----------
+    templates : int
+        K: nodes below K are templates.
+    order, start : ndarray
+        Every node's children (`ViewTree.children`).
+    shown : (K + N,) ndarray
+        The template that shows each node.
+    first : ndarray
+        The nodes of the first level with at least `start_nodes` nodes (or every template).
+    first_stack : TemplateStack
+        Their coarse templates.
+    """
+
+    templates: int
+    order: np.ndarray
+    start: np.ndarray
+    shown: np.ndarray
+    first: np.ndarray
+    first_stack: TemplateStack
+
+    @classmethod
+    def of(cls, tree, coarse: TemplateStack, start_nodes: int) -> "SearchTree":
+        order, start = tree.children()
+        k = tree.templates
+        shown = tree.shown_by(np.arange(len(tree)))
+        searcher = cls(k, order, start, shown, order[start[0]:start[1]], coarse)
+        first = searcher.first
+        while len(first) < start_nodes and np.any(first >= k):
+            inner = first >= k
+            first = np.concatenate([first[~inner], searcher.children(first[inner])[0]])
+        first = np.sort(first)
+        return cls(k, order, start, shown, first, coarse.subset(shown[first]))
+
+    def children(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The children of inner `nodes`, and for each the position of its parent in `nodes`."""
+        low, high = self.start[nodes + 1], self.start[nodes + 2]
+        counts = high - low
+        owner = np.repeat(np.arange(len(nodes)), counts)
+        within = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        return self.order[np.repeat(low, counts) + within], owner
 
 
 def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: int) -> TemplateStack:
@@ -548,7 +631,8 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
              int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
-    ranked, corners = coarse_search(index, window, reach, config)
+    search = tree_search if config.search == "tree" and index.tree is not None else coarse_search
+    ranked, corners = search(index, window, reach, config)
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
                              config.robust_mm, config.min_iou, index.pixels)
     chosen = distinct(placements, db.rotations, distance, config)
@@ -587,6 +671,85 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
         order = order[np.sort(first)]
     ranked = order[:config.refine_count].astype(int)
     return ranked, grid[best[ranked]] * f
+
+
+def tree_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, int],
+                config: RoughConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 by descending the view tree: what `coarse_search` returns, for a few templates' work per level.
+
+    1. the nodes of the tree's first wide level (`SearchTree.first`), each shown by one
+       template, at every `tree_start_stride`-th shift of the coarse grid;
+    2. of the inner nodes scored, the `tree_beam` best, and those within `tree_margin` of
+       the best (at most `tree_beam_max`), are opened (`open_branches`): their children are
+       scored at the shifts within `tree_reach_steps` of their parent's best (`local_best`);
+    3. again, down to the templates; every template scored is ranked as `coarse_search`
+       ranks them (a template met on the first level is scored around its best there too).
+
+    Returns
+    -------
+    ranked : ndarray of int
+        The `refine_count` best templates found, best first.
+    corners : (n, 2) ndarray
+        Each one's best placement: its top-left in full-resolution window pixels.
+    """
+    f, tree = index.factor, index.tree
+    steps = (2 * reach[0] // f + 1, 2 * reach[1] // f + 1)
+    grid = np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
+    patches = window.patches(index.coarse_shape, grid, f)
+    centre = np.array(steps) // 2
+    stride = max(1, config.tree_start_stride)
+    sparse = np.flatnonzero(np.all((grid - centre) % stride == 0, axis=1))
+    error = placement_error(tree.first_stack, *(p[sparse] for p in patches), config.min_coverage,
+                            min_iou=config.min_iou)
+    nodes, at = tree.first, sparse[np.argmin(error, axis=1)]
+    best = error[np.arange(len(nodes)), np.argmin(error, axis=1)]
+    leaf = nodes < tree.templates
+    if stride > 1 and leaf.any():   # a template of the first level: around its best shift, as its siblings below
+        best[leaf], at[leaf] = local_best(index, nodes[leaf], at[leaf], patches, steps, config)
+    k = tree.templates
+    leaf_error, leaf_at = np.full(k, np.inf), np.zeros(k, np.int64)
+    while len(nodes):
+        leaf = nodes < k
+        leaf_error[nodes[leaf]], leaf_at[nodes[leaf]] = best[leaf], at[leaf]
+        inner = np.flatnonzero(~leaf & np.isfinite(best))
+        opened = inner[open_branches(best[inner], config)]
+        if len(opened) == 0:
+            break
+        nodes, owner = tree.children(nodes[opened])
+        best, at = local_best(index, nodes, at[opened][owner], patches, steps, config)
+    order = np.argsort(leaf_error, kind="stable")
+    order = order[np.isfinite(leaf_error[order])]
+    if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
+        _, first = np.unique(index.view[order], return_index=True)
+        order = order[np.sort(first)]
+    ranked = order[:config.refine_count].astype(int)
+    return ranked, grid[leaf_at[ranked]] * f
+
+
+def open_branches(errors: np.ndarray, config: RoughConfig) -> np.ndarray:
+    """Positions of the branches to open: the `tree_beam` best errors, and those within `tree_margin` of the
+    best, `tree_beam_max` at most."""
+    if len(errors) == 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(errors, kind="stable")
+    close = int(np.searchsorted(errors[order], errors[order[0]] * (1 + config.tree_margin), side="right"))
+    return np.sort(order[:min(max(config.tree_beam, close), config.tree_beam_max)])
+
+
+def local_best(index: TemplateIndex, nodes: np.ndarray, around: np.ndarray, patches, steps: tuple[int, int],
+               config: RoughConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Each node's template scored at the coarse shifts within `tree_reach_steps` of its shift `around`
+    (indices into the coarse grid of `steps`): its least error and where."""
+    r = config.tree_reach_steps
+    offsets = np.array([(i, j) for i in range(-r, r + 1) for j in range(-r, r + 1)])
+    row, col = np.divmod(around, steps[1])
+    rows = np.clip(row[:, None] + offsets[None, :, 0], 0, steps[0] - 1)
+    cols = np.clip(col[:, None] + offsets[None, :, 1], 0, steps[1] - 1)
+    shifts = rows * steps[1] + cols                                            # (n, s)
+    stack = index.coarse.subset(index.tree.shown[nodes])
+    error = placement_error(stack, *(p[shifts] for p in patches), config.min_coverage, min_iou=config.min_iou)
+    j = np.argmin(error, axis=1)
+    return error[np.arange(len(nodes)), j], shifts[np.arange(len(nodes)), j]
 
 
 def templates_per_block(placements: int, requested: int | None = None) -> int:
@@ -753,23 +916,82 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     shared placements or (K, S, P). With `robust_mm` (placements of each template's
     own only), the depth error is `truncated_depth_error`.
 
+    The masked sums are matrix products; what is made of them, pixel pair by pixel
+    pair, is one compiled pass (`combined_error`) for the depth error of `masked_ncc`.
+
     Returns
     -------
     (K, S) ndarray, mm
     """
-    if robust_mm is not None and patches.ndim == 3:
-        rms = truncated_depth_error(stack, patches, valid, robust_mm)
-    else:
-        _, _, rms = masked_ncc(stack, patches, valid)
     sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
     counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
     n_s = patches.shape[-2]
     overlap, shared = counts[:, :n_s], counts[:, n_s:]
-    union = overlap + candidate.sum(axis=-1) - shared
-    iou = shared / np.maximum(union, 1.0)
-    coverage = overlap / np.maximum(stack.area[:, None], 1)
-    ok = (coverage >= min_coverage) & (iou > min_iou)
-    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+    candidate_px = candidate.sum(axis=-1).astype(np.float64)
+    if candidate_px.ndim == 1:
+        candidate_px = np.broadcast_to(candidate_px, overlap.shape)
+    if robust_mm is not None and patches.ndim == 3:
+        rms = truncated_depth_error(stack, patches, valid, robust_mm)
+        union = overlap + candidate_px - shared
+        iou = shared / np.maximum(union, 1.0)
+        coverage = overlap / np.maximum(stack.area[:, None], 1)
+        ok = (coverage >= min_coverage) & (iou > min_iou)
+        return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+    n, sum_t, sum_t2, sum_s, sum_s2, sum_ts = masked_sums(stack, patches, valid)
+    return combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, candidate_px,
+                          stack.area.astype(np.float32), np.float32(min_coverage), float(min_iou),
+                          float(MIN_OVERLAP_PX), np.float32(MIN_VARIANCE))
+
+
+def masked_sums(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray):
+    """The masked sums behind `masked_ncc`: pixels compared, and the sums of t, t^2, s, s^2, t s over them,
+    each (K, S) float32, the scan centred on its mean."""
+    n_s = patches.shape[-2]
+    level = patches[valid].mean() if valid.any() else 0.0
+    s = np.where(valid, patches - level, 0.0).astype(np.float32)
+    pixels = valid.astype(np.float32)
+    scan_sets = np.concatenate([s, s * s], axis=-2)
+    if patches.ndim == 2:
+        k = len(stack)
+        counts = exact_product(stack.weights.reshape(3 * k, -1), pixels).reshape(3, k, -1)
+        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
+    else:
+        counts = np.einsum("gkp,ksp->gks", stack.weights, pixels)
+        sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
+    return counts[0], counts[1], counts[2], sums[0, :, :n_s], sums[0, :, n_s:], sums[1, :, :n_s]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
+def combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, candidate_px, area, min_coverage,
+                   min_iou, min_overlap, min_variance):  # pragma: no cover - compiled
+    """``rms / IoU`` of every (template, placement) from the masked sums, in one pass (see `placement_error`).
+
+    The arithmetic is that of `masked_ncc` and `placement_error` written with numpy, in
+    the same order and precision (float32 for the depth error, float64 for the IoU), so
+    that the numbers are the same to the bit (tests/test_rough.py checks it).
+    """
+    k, m = n.shape
+    error = np.empty((k, m), np.float64)
+    for i in range(k):
+        floor = area[i] if area[i] > np.float32(1) else np.float32(1)
+        for j in range(m):
+            count = n[i, j]
+            cov = sum_ts[i, j] - sum_t[i, j] * sum_s[i, j] / count
+            var_t = sum_t2[i, j] - sum_t[i, j] * sum_t[i, j] / count
+            var_s = sum_s2[i, j] - sum_s[i, j] * sum_s[i, j] / count
+            ncc = cov / np.sqrt(var_t * var_s)
+            spread = var_t + var_s - np.float32(2) * cov
+            rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
+            bad = (count < min_overlap or var_t <= min_variance * count or var_s <= min_variance * count
+                   or not np.isfinite(ncc))
+            union = (np.float64(overlap[i, j]) + candidate_px[i, j]) - np.float64(shared[i, j])
+            iou = np.float64(shared[i, j]) / (union if union > 1.0 else 1.0)
+            coverage = overlap[i, j] / floor
+            if bad or not (coverage >= min_coverage and iou > min_iou):
+                error[i, j] = np.inf
+            else:
+                error[i, j] = np.float64(rms) / (iou if iou > 1e-6 else 1e-6)
+    return error
 
 
 def template_pose(db: TemplateDatabase, k: int, peak_px: tuple[float, float], base_mm: float,
@@ -827,4 +1049,4 @@ def _parabola_offset(values: np.ndarray, r: int, c: int, axis: int) -> float:
 
 __all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_search",
            "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses",
-           "shifted_patches", "template_pose"]
+           "shifted_patches", "template_pose", "tree_search"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -13,9 +14,9 @@ from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
+from registration.rough import (RoughConfig, inner_masks, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
                                 fine_search, masked_ncc, placement_error, placement_hypothesis, pool, rough_poses,
-                                shifted_patches, template_pose, truncated_depth_error)
+                                shifted_patches, template_pose, tree_search, truncated_depth_error)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
@@ -346,6 +347,27 @@ def test_coarse_search_ranks_the_right_template(bolt, database, index):
     assert (corners % f == 0).all()
 
 
+@pytest.mark.parametrize("x_deg, z_deg", GRID_POSES[:3])
+def test_tree_search_descends_to_the_right_template(bolt, database, x_deg, z_deg):
+    """The view tree's descent finds, on a clean scan of a bolt at a grid pose, a template the exhaustive search
+    ranks first, for a small share of its work (the tree's first level and a few branches)."""
+    config = replace(LocateConfig.for_database(database).rough, search="tree", tree_start_nodes=16)
+    index = TemplateIndex.build(database, config.coarse_factor, start_nodes=config.tree_start_nodes)
+    assert 16 <= len(index.tree.first) < len(database) / 4
+    k = _grid_rotation(database, x_deg, z_deg)
+    _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
+    f = index.factor
+    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
+             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
+    ranked, corners = tree_search(index, window, reach, config)
+    exhaustive, exhaustive_corners = coarse_search(index, window, reach, config)
+    assert ranked[0] == exhaustive[0]
+    np.testing.assert_array_equal(corners[0], exhaustive_corners[0])
+    assert rotation_error_deg(database.rotations[ranked[0]], database.rotations[k], database.symmetry) <= 10.0 + 1e-6
+    assert (corners % f == 0).all() and len(ranked) <= config.refine_count
+
+
 def test_fine_search_and_placement_hypothesis_put_the_template_on_the_bolt(bolt, database):
     k = _grid_rotation(database, 80.0, 30.0)
     pose, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
@@ -411,3 +433,43 @@ def test_robust_placement_error_prefers_the_template_that_fits_the_candidate():
     error = placement_error(stack, patches, valid, candidate, min_coverage=0.4, robust_mm=2.0,
                             min_iou=RoughConfig().min_iou)
     assert error[1, 1] < error[0, 0]
+
+
+# -- the compiled pass of placement_error -----------------------------------------------------------------------------
+def _placement_error_in_numpy(stack, patches, valid, candidate, min_coverage, min_iou):
+    """placement_error as it was written with numpy before its pass was compiled: the reference."""
+    _, _, rms = masked_ncc(stack, patches, valid)
+    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
+    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
+    n_s = patches.shape[-2]
+    overlap, shared = counts[:, :n_s], counts[:, n_s:]
+    union = overlap + candidate.sum(axis=-1) - shared
+    iou = shared / np.maximum(union, 1.0)
+    coverage = overlap / np.maximum(stack.area[:, None], 1)
+    ok = (coverage >= min_coverage) & (iou > min_iou)
+    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+
+
+@pytest.mark.parametrize("own_placements", [False, True])
+def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
+    """The rankings of the coarse search must not move: every number as numpy computed it, infinities included."""
+    rng = np.random.default_rng(21)
+    k, s, shape = 40, 30, (7, 9)
+    depth = rng.normal(4.0, 1.5, (k, *shape))
+    mask = rng.random((k, *shape)) < 0.75
+    mask[0] = False                                    # no footprint: never a placement
+    depth[1] = 3.0                                     # a flat template: masked_ncc's guard
+    stack = TemplateStack.of(depth, mask, inner_masks(mask, 1))
+    p = shape[0] * shape[1]
+    patches = 20.0 + rng.normal(0.0, 1.0, (s, p))
+    valid = rng.random((s, p)) < 0.8
+    valid[3] = False                                   # a placement with no scan data
+    candidate = valid & (rng.random((s, p)) < 0.7)
+    if own_placements:
+        patches, valid, candidate = (np.broadcast_to(x, (k, s, p)).copy() for x in (patches, valid, candidate))
+    compiled = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
+    reference = _placement_error_in_numpy(stack, patches, valid, candidate, 0.4, 0.25)
+    assert compiled.dtype == reference.dtype and compiled.shape == (k, s)
+    assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
+    assert np.isfinite(compiled).sum() > k * s // 4   # most placements are scored
+    np.testing.assert_array_equal(compiled, reference)

@@ -17,7 +17,10 @@ from scanner.zoo import zoo_part
 def plate_db():
     """The zoo's plate (no symmetry) at a coarse SO(3) step: a few hundred distinct views."""
     part = zoo_part("plate")
-    return build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=30), part_name=part.name)
+    database = build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=30), part_name=part.name)
+    assert database.tree is None          # built when asked for, not with every database
+    database.view_tree()
+    return database
 
 
 def leaves_under(tree: ViewTree, node: int) -> set[int]:
