@@ -21,12 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from skimage import measure, morphology
 
+from scanner import compiled
 from scanner.calibration import Calibration
 from scanner.spikes import continuous_components, lower_virtual_plane
-
-EIGHT = np.ones((3, 3), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -145,6 +143,68 @@ class Candidate:
         return int(self.mask.sum())
 
 
+class Regions:
+    """The labels of a label image, with what the algorithms ask of each: area, bounding box, pixels.
+
+    A label image's pixels sorted once by label (stably, so each label's pixels stay in
+    raster order, as ``skimage.measure.regionprops``'s ``coords``) serve every label's
+    statistics; labels without pixels are left out.
+
+    Parameters
+    ----------
+    labels : (H, W) int ndarray
+        0 for the background.
+    """
+
+    def __init__(self, labels: np.ndarray):
+        self.labels = labels
+        flat = labels.ravel()
+        self.areas = np.bincount(flat, minlength=1)
+        self.present = np.flatnonzero(self.areas[1:]) + 1
+        self._order = np.argsort(flat, kind="stable")
+        self._starts = np.concatenate([[0], np.cumsum(self.areas)])
+        self._slices = ndimage.find_objects(labels)
+
+    def __iter__(self):
+        return iter(self.present.tolist())
+
+    def area(self, label: int) -> int:
+        return int(self.areas[label])
+
+    def bbox(self, label: int) -> tuple[int, int, int, int]:
+        """(min_row, min_col, max_row + 1, max_col + 1), as skimage's ``bbox``."""
+        rows, cols = self._slices[label - 1]
+        return rows.start, cols.start, rows.stop, cols.stop
+
+    def pixels(self, label: int) -> np.ndarray:
+        """Flat indices of the label's pixels, in raster order."""
+        return self._order[self._starts[label]:self._starts[label + 1]]
+
+    def coords(self, label: int) -> np.ndarray:
+        """(N, 2) row and column of the label's pixels, in raster order."""
+        return np.stack(np.unravel_index(self.pixels(label), self.labels.shape), axis=1)
+
+    def values(self, image: np.ndarray, label: int) -> np.ndarray:
+        """`image` at the label's pixels, in raster order."""
+        return image.ravel()[self.pixels(label)]
+
+    def wider_than(self, label: int, calibration: Calibration, limit_mm: float) -> bool:
+        """Whether the label's largest extent (its Feret diameter) exceeds `limit_mm` (see `_wider_than`)."""
+        return _wider_than(self.bbox(label), lambda: self.coords(label), calibration, limit_mm)
+
+
+def _members(chosen, n: int) -> np.ndarray:
+    """(n + 1,) bool table of the labels in `chosen`: indexed by a label image, the mask of their pixels."""
+    table = np.zeros(n + 1, bool)
+    table[np.asarray(chosen, dtype=np.int64)] = True
+    return table
+
+
+def in_labels(labels: np.ndarray, chosen) -> np.ndarray:
+    """(H, W) bool: the pixels of `labels` whose label is one of `chosen` (``np.isin``, by a lookup table)."""
+    return _members(chosen, int(labels.max(initial=0)))[labels]
+
+
 def oversized_tops(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
                    max_spike_px: int = 100, step_mm: float = 0.01) -> np.ndarray:
     """Structures whose top is wider than any part's: a bin rim higher than the parts, an empty floor.
@@ -165,12 +225,12 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
         top = lower_virtual_plane(rest, max_spike_px, step_mm)
         band = np.isfinite(rest) & (rest > top - config.top_band_mm)
         labels = label_regions(rest, band, config.edge_jump_mm)
-        wide = [r.label for r in measure.regionprops(labels)
-                if _wider_than(r, calibration, config.max_top_extent_mm)]
+        regions = Regions(labels)
+        wide = [label for label in regions if regions.wider_than(label, calibration, config.max_top_extent_mm)]
         if not wide:
             break
         # the outline that edge dilation took from it goes too: a ring of floor left round a part makes edges
-        found = reclaim_edges(np.isin(labels, wide), rest, config.edge_jump_mm)
+        found = reclaim_edges(in_labels(labels, wide), rest, config.edge_jump_mm)
         aside |= found
         rest[found] = np.nan
     return aside
@@ -197,17 +257,12 @@ def depth_edges(heights: np.ndarray, jump_mm: float) -> np.ndarray:
     Missing data makes no edge: labels are taken over valid pixels only, so it
     separates them already, and an edge there would only eat into the part.
     """
-    padded = np.pad(heights, 1, constant_values=np.nan)
-    rows, cols = heights.shape
-    edges = np.zeros(heights.shape, bool)
-    for dr in (-1, 0, 1):
-        for dc in (-1, 0, 1):
-            if dr == dc == 0:
-                continue
-            neighbour = padded[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols]
-            with np.errstate(invalid="ignore"):
-                edges |= np.abs(heights - neighbour) > jump_mm
-    return edges & np.isfinite(heights)
+    valid = np.isfinite(heights)
+    # the highest and the lowest valid 8-neighbour (the pixel itself included: it differs from itself by 0)
+    highest = compiled.max_filter(np.where(valid, heights, -np.inf))
+    lowest = compiled.min_filter(np.where(valid, heights, np.inf))
+    with np.errstate(invalid="ignore"):
+        return ((highest - heights > jump_mm) | (heights - lowest > jump_mm)) & valid
 
 
 def _bridges(x: tuple[bool, ...]) -> bool:
@@ -232,7 +287,7 @@ def _bridges(x: tuple[bool, ...]) -> bool:
 # Ring offsets (row, col) in the order of `_bridges`, and the table over all 256 rings.
 _RING = ((0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1))
 _BRIDGE_TABLE = np.array([_bridges(tuple(bool(code >> i & 1) for i in range(8))) for code in range(256)])
-_RING_WEIGHTS = np.zeros((3, 3), np.int64)
+_RING_WEIGHTS = np.zeros((3, 3), np.int32)
 for _bit, (_dr, _dc) in enumerate(_RING):
     _RING_WEIGHTS[1 + _dr, 1 + _dc] = 1 << _bit
 
@@ -243,26 +298,27 @@ def bridge(mask: np.ndarray) -> np.ndarray:
     Each 0-pixel's ring of 8 neighbours is read as a byte and looked up in the table of
     Pratt's rules (`_bridges`), as Matlab does.
     """
-    # correlate sums weight * value over the neighbourhood: the ring's byte at every pixel
-    code = ndimage.correlate(mask.astype(np.int64), _RING_WEIGHTS, mode="constant", cval=0)
+    # the weighted sum over the neighbourhood: the ring's byte at every pixel
+    code = compiled.correlate_ring(mask, _RING_WEIGHTS)
     return mask | (~mask & _BRIDGE_TABLE[code])
 
 
 def label_regions(heights: np.ndarray, keep: np.ndarray, jump_mm: float) -> np.ndarray:
     """Label the kept pixels once depth edges (dilated by a pixel, then bridged) have split them."""
-    edges = bridge(morphology.dilation(depth_edges(np.where(keep, heights, np.nan), jump_mm), EIGHT))
-    return measure.label(keep & ~edges, connectivity=1)
+    edges = bridge(compiled.dilate(depth_edges(np.where(keep, heights, np.nan), jump_mm), shape="square"))
+    return compiled.label(keep & ~edges, connectivity=4)[0]
 
 
 def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig) -> int | None:
     """The label of the topmost part if it is whole: the highest label whose area is a part's; else None."""
+    regions = Regions(labels)
     best, best_top = None, -np.inf
-    for region in measure.regionprops(labels):
-        top = np.nanmax(heights[tuple(region.coords.T)])
+    for label in regions:
+        top = np.nanmax(regions.values(heights, label))
         if top > best_top:
-            best, best_top = region, top
-    if best is not None and config.min_area_px <= best.area <= config.max_area_px:
-        return best.label
+            best, best_top = label, top
+    if best is not None and config.min_area_px <= regions.area(best) <= config.max_area_px:
+        return best
     return None
 
 
@@ -277,25 +333,26 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     master's than `join_distance_mm`.
     """
     # A fragment is neither smaller than the smallest feature nor larger than a whole part (the floor).
-    regions = [r for r in measure.regionprops(labels)
-               if config.fragment_area_px <= r.area <= config.max_area_px
-               and not _wider_than(r, calibration, config.max_top_extent_mm)]
+    all_regions = Regions(labels)
+    regions = [label for label in all_regions
+               if config.fragment_area_px <= all_regions.area(label) <= config.max_area_px
+               and not all_regions.wider_than(label, calibration, config.max_top_extent_mm)]
     if not regions:
         return []
-    means = {r.label: float(np.nanmean(heights[tuple(r.coords.T)])) - cut_mm for r in regions}
-    master = max(regions, key=lambda r: means[r.label])
+    means = {label: float(np.nanmean(all_regions.values(heights, label))) - cut_mm for label in regions}
+    master = max(regions, key=lambda label: means[label])
     pitch = np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
 
-    def centre_mm(region) -> np.ndarray:
-        r0, c0, r1, c1 = region.bbox
+    def centre_mm(label: int) -> np.ndarray:
+        r0, c0, r1, c1 = all_regions.bbox(label)
         return np.array([(r0 + r1 - 1) / 2, (c0 + c1 - 1) / 2]) * pitch
 
-    joined = [master.label]
-    for region in regions:
-        if region.label == master.label or means[region.label] < config.master_fraction * means[master.label]:
+    joined = [master]
+    for label in regions:
+        if label == master or means[label] < config.master_fraction * means[master]:
             continue
-        if np.linalg.norm(centre_mm(region) - centre_mm(master)) < config.join_distance_mm:
-            joined.append(region.label)
+        if np.linalg.norm(centre_mm(label) - centre_mm(master)) < config.join_distance_mm:
+            joined.append(label)
     return joined
 
 
@@ -328,21 +385,23 @@ def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels:
     edge stay out.
     """
     grown = mask.copy()
-    padded_shape = heights.shape
+    shape = heights.shape
     for _ in range(pixels):
-        front = morphology.dilation(grown, EIGHT) & ~grown & np.isfinite(heights)
-        if not front.any():
+        front = compiled.dilate(grown, shape="square") & ~grown & np.isfinite(heights)
+        rows, cols = np.nonzero(front)
+        if rows.size == 0:
             break
-        close = np.zeros(padded_shape, bool)
+        close = np.zeros(rows.size, bool)
+        here = heights[rows, cols]
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
                 if dr == dc == 0:
                     continue
-                neighbour_in = np.roll(np.roll(grown, dr, axis=0), dc, axis=1)
-                neighbour_z = np.roll(np.roll(heights, dr, axis=0), dc, axis=1)
+                # the neighbour as np.roll reaches it: across the image's sides, around to the other side
+                r, c = (rows - dr) % shape[0], (cols - dc) % shape[1]
                 with np.errstate(invalid="ignore"):
-                    close |= neighbour_in & (np.abs(heights - neighbour_z) <= jump_mm)
-        grown |= front & close
+                    close |= grown[r, c] & (np.abs(here - heights[r, c]) <= jump_mm)
+        grown[rows[close], cols[close]] = True
     return grown
 
 
@@ -379,9 +438,9 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
     one = algorithm_one(labels, local, config)
     fine = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
-    fine[np.isin(fine, beyond_window(fine, window, usable.shape))] = 0
+    fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
     used = algorithm_two(fine, local, cut, calibration, config)
-    joined = np.isin(fine, used) if used else None
+    joined = in_labels(fine, used) if used else None
     if one is not None:
         chosen, algorithm = labels == one, 1
         # Algorithm 1 may have taken one feature of a part (a head) for all of it: algorithm 2's
@@ -406,21 +465,22 @@ def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: Segme
     return mask
 
 
-def _wider_than(region, calibration: Calibration, limit_mm: float) -> bool:
+def _wider_than(bbox: tuple[int, int, int, int], coords, calibration: Calibration, limit_mm: float) -> bool:
     """Whether a label's largest extent (its Feret diameter) exceeds `limit_mm`.
 
     The bounding box's diagonal bounds the Feret diameter from above and decides most
-    labels without a convex hull; it alone would be up to 1.4 times a compact part's
+    labels without a convex hull (`coords`, a callable giving the label's (N, 2) pixels,
+    is called only when it does not); it alone would be up to 1.4 times a compact part's
     diameter when the part is turned 45 degrees.
     """
-    return _bbox_diagonal_mm(region.bbox, calibration) > limit_mm and _extent_mm(region, calibration) > limit_mm
+    return _bbox_diagonal_mm(bbox, calibration) > limit_mm and _extent_mm(bbox, coords(), calibration) > limit_mm
 
 
-def _extent_mm(region, calibration: Calibration) -> float:
+def _extent_mm(bbox: tuple[int, int, int, int], coords: np.ndarray, calibration: Calibration) -> float:
     """A label's largest extent in mm (its Feret diameter), which no part seen from above has larger than its
     diameter."""
-    diagonal = _bbox_diagonal_mm(region.bbox, calibration)
-    points = region.coords * np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
+    diagonal = _bbox_diagonal_mm(bbox, calibration)
+    points = coords * np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
     if len(points) < 3:
         return diagonal
     from scipy.spatial import ConvexHull, QhullError
@@ -439,5 +499,5 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
     return math.hypot((r1 - r0) * calibration.y_pitch_mm, (c1 - c0) * calibration.x_pitch_mm)
 
 
-__all__ = ["Candidate", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
-           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "segment_topmost"]
+__all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
+           "crop_window", "cut_below", "depth_edges", "in_labels", "label_regions", "oversized_tops", "segment_topmost"]

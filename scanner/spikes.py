@@ -17,9 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
-from scipy.sparse.csgraph import connected_components
 
+from .compiled import label_continuous
 
 
 @dataclass(frozen=True)
@@ -89,14 +88,15 @@ def lower_virtual_plane(heights: np.ndarray, max_spike_px: int = 100, step_mm: f
     float
         The plane's final height; the lowest valid height if fewer than N+1 pixels are valid.
     """
-    values = np.sort(heights[np.isfinite(heights)])[::-1]
+    values = heights[np.isfinite(heights)]
     if values.size == 0:
         raise ValueError("no valid pixels: the virtual plane has nothing to rest on")
     if values.size <= max_spike_px:
-        return float(values[-1])
+        return float(values.min())
     # The count above the plane first exceeds N when the plane passes below the
     # (N+1)-th highest value; walk there in whole steps from the maximum.
-    top, support = values[0], values[max_spike_px]
+    support = np.partition(values, values.size - 1 - max_spike_px)[values.size - 1 - max_spike_px]
+    top = values.max()
     steps = np.floor((top - support) / step_mm) + 1
     return float(top - steps * step_mm)
 
@@ -118,12 +118,12 @@ def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_sp
     small = small[small > 0]
     is_spike = np.zeros(n + 1, bool)
     if small.size:  # only patches small enough to be spikes need their median
-        in_small = np.isin(labels, small)
+        in_small = _members(small, n)[labels]
         highest = np.full(n + 1, -np.inf)
         np.fmax.at(highest, labels[in_small], heights[in_small])  # fmax: removed spikes are NaN by now
         maybe = small[highest[small] > plane_mm]
         if maybe.size:  # a few patches: their pixels, gathered once
-            chosen = np.isin(labels, maybe)
+            chosen = _members(maybe, n)[labels]
             values, owners = heights[chosen], labels[chosen]
             for label in maybe:
                 is_spike[label] = np.nanmedian(values[owners == label]) > plane_mm
@@ -131,33 +131,23 @@ def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_sp
 
 
 def continuous_components(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarray, int]:
-    """Label surface patches: valid pixels joined where 8-neighbours differ by at most `max_jump_mm`.
+    """Label surface patches: valid pixels joined where 8-neighbours differ by at most `max_jump_mm`
+    (`scanner.compiled.label_continuous`).
 
     Returns
     -------
     labels : (H, W) ndarray of int
-        0 for missing pixels, 1..n for the patches.
+        0 for missing pixels, 1..n for the patches, numbered in raster order of their first pixel.
     n : int
     """
-    valid = np.isfinite(heights)
-    ids = np.full(heights.shape, -1, dtype=np.int64)
-    ids[valid] = np.arange(valid.sum())
-    rows, cols = heights.shape
-    edges_a, edges_b = [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        a = (slice(0, rows - dr), slice(max(0, -dc), cols - max(0, dc)))
-        b = (slice(dr, rows), slice(max(0, dc), cols - max(0, -dc)))
-        joined = valid[a] & valid[b] & (np.abs(heights[a] - heights[b]) <= max_jump_mm)
-        edges_a.append(ids[a][joined])
-        edges_b.append(ids[b][joined])
-    n_valid = int(valid.sum())
-    graph = sparse.coo_matrix(
-        (np.ones(sum(e.size for e in edges_a)), (np.concatenate(edges_a), np.concatenate(edges_b))),
-        shape=(n_valid, n_valid))
-    n, component = connected_components(graph, directed=False)
-    labels = np.zeros(heights.shape, dtype=np.int64)
-    labels[valid] = component + 1
-    return labels, int(n)
+    return label_continuous(heights, max_jump_mm)
+
+
+def _members(chosen: np.ndarray, n: int) -> np.ndarray:
+    """(n + 1,) bool table of the labels in `chosen`: indexed by a label image, the mask of their pixels."""
+    table = np.zeros(n + 1, bool)
+    table[chosen] = True
+    return table
 
 
 def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float,

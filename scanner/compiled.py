@@ -1,0 +1,204 @@
+"""Compiled loops on the pixel grid: OpenCV's labelling and morphology, and one numba kernel.
+
+The segmentation, the spike removal and the depth check make many passes over small
+masks (200 × 200 px or less). numpy, scipy.ndimage and scikit-image do each pass in C
+but pay a Python call, an allocation and a conversion for it; OpenCV's labelling and
+morphology do the same work in one call. These wrappers give them the semantics the
+code was written against, so that results are the same to the pixel:
+
+- `label` numbers the components of a mask in raster order of their first pixel, as
+  `scipy.ndimage.label` and `skimage.measure.label` do (OpenCV's own order may differ).
+- `dilate` and `erode` repeat a 4-connected cross (`scipy.ndimage.binary_dilation`'s
+  default structure) or a 3 × 3 square (`skimage.morphology.dilation` with an 8-connected
+  footprint); the image's outside is background, as in scipy's ``border_value=0``.
+- `correlate_ring` sums a 3 × 3 integer kernel over a mask, zero outside (what
+  `scipy.ndimage.correlate` does with ``mode="constant"``).
+
+Where no OpenCV call fits (labelling a height map by the height steps between
+neighbours, rather than a mask), one numba kernel does it: `label_continuous`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numba import njit
+
+CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+SQUARE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+_KERNELS = {"cross": CROSS, "square": SQUARE}
+
+
+def _as_u8(mask: np.ndarray) -> np.ndarray:
+    """A bool mask as the contiguous 0/1 bytes OpenCV reads."""
+    return np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+
+
+def label(mask: np.ndarray, connectivity: int = 4) -> tuple[np.ndarray, int]:
+    """Label the connected components of `mask`, numbered 1..n in raster order of their first pixel.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+    connectivity : {4, 8}
+        4: pixels sharing a side join (``skimage.measure.label(connectivity=1)``,
+        scipy's default); 8: sharing a corner is enough.
+
+    Returns
+    -------
+    labels : (H, W) int32 ndarray
+        0 off the mask.
+    n : int
+        The number of components.
+    """
+    n, labels = cv2.connectedComponents(_as_u8(mask),
+                                        connectivity=connectivity, ltype=cv2.CV_32S)
+    return _raster_order(labels, n - 1), n - 1
+
+
+def label_with_stats(mask: np.ndarray, connectivity: int = 4) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """`label`, with every component's area and bounding box.
+
+    Returns
+    -------
+    labels : (H, W) int32 ndarray
+    n : int
+    areas : (n + 1,) int ndarray
+        Pixels of each label (index 0: the background).
+    boxes : (n + 1, 4) int ndarray
+        (min_row, min_col, max_row + 1, max_col + 1) of each label, as skimage's ``bbox``.
+    """
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        _as_u8(mask), connectivity=connectivity,
+        ltype=cv2.CV_32S)
+    n = count - 1
+    order = _first_pixel_order(labels, n)
+    if order is not None:
+        labels = order[labels]
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(order.size, dtype=order.dtype)
+        stats = stats[inverse]
+    x, y, w, h, area = stats.T
+    boxes = np.stack([y, x, y + h, x + w], axis=1)
+    return labels, n, area.astype(np.int64), boxes
+
+
+def _first_pixel_order(labels: np.ndarray, n: int) -> np.ndarray | None:
+    """The relabelling table that numbers OpenCV's labels by their first pixel, or None if they are so already
+    (as its sequential 4-connected labelling leaves them: each new label, read in raster order, is one more
+    than the largest before it)."""
+    flat = labels.ravel()
+    if n < 2 or np.diff(np.maximum.accumulate(flat)).max(initial=0) <= 1:
+        return None
+    _, first = np.unique(flat, return_index=True)  # first pixel of labels 0..n (all present)
+    rank = np.argsort(np.argsort(first[1:], kind="stable"), kind="stable")
+    table = np.zeros(n + 1, np.int32)
+    table[1:] = rank + 1
+    return table
+
+
+def _raster_order(labels: np.ndarray, n: int) -> np.ndarray:
+    order = _first_pixel_order(labels, n)
+    return labels if order is None else order[labels]
+
+
+def dilate(mask: np.ndarray, iterations: int = 1, shape: str = "cross") -> np.ndarray:
+    """(H, W) bool: `mask` dilated `iterations` times by a 3 × 3 cross or square; outside the image is background."""
+    if iterations <= 0:
+        return mask.copy()
+    return cv2.dilate(_as_u8(mask), _KERNELS[shape], iterations=iterations).view(bool)
+
+
+def erode(mask: np.ndarray, iterations: int = 1, shape: str = "cross") -> np.ndarray:
+    """(H, W) bool: `mask` eroded `iterations` times by a 3 × 3 cross or square; outside the image is background
+    (a mask touching the border is eroded there, as scipy's ``border_value=0``)."""
+    if iterations <= 0:
+        return mask.copy()
+    return cv2.erode(_as_u8(mask), _KERNELS[shape], iterations=iterations,
+                     borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
+
+
+def max_filter(values: np.ndarray) -> np.ndarray:
+    """(H, W): the largest of each pixel's 3 × 3 neighbourhood; -inf entries and outside the image never win."""
+    return cv2.dilate(values, SQUARE)
+
+
+def min_filter(values: np.ndarray) -> np.ndarray:
+    """(H, W): the smallest of each pixel's 3 × 3 neighbourhood; +inf entries and outside the image never win."""
+    return cv2.erode(values, SQUARE)
+
+
+def correlate_ring(mask: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(H, W) int32: at every pixel, the sum of the 3 × 3 integer `weights` over the set pixels around it
+    (zero outside the image), as ``scipy.ndimage.correlate(mask, weights, mode="constant")``."""
+    summed = cv2.filter2D(_as_u8(mask), cv2.CV_32F, weights.astype(np.float32),
+                          borderType=cv2.BORDER_CONSTANT)
+    return summed.astype(np.int32)
+
+
+@njit(cache=True, inline="always")
+def _root(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@njit(cache=True, inline="always")
+def _join(parent, a, b):  # pragma: no cover - compiled
+    a, b = _root(parent, a), _root(parent, b)
+    if a < b:  # the root is the earlier pixel, so that labels follow the raster order
+        parent[b] = a
+    elif b < a:
+        parent[a] = b
+
+
+@njit(cache=True)
+def _continuous_kernel(heights, max_jump):  # pragma: no cover - compiled
+    rows, cols = heights.shape
+    valid = np.isfinite(heights)
+    parent = np.arange(rows * cols, dtype=np.int32)
+    for r in range(rows):
+        for c in range(cols):
+            if not valid[r, c]:
+                continue
+            z, here = heights[r, c], r * cols + c
+            # the neighbours already visited: W, NW, N, NE
+            if c > 0 and valid[r, c - 1] and abs(z - heights[r, c - 1]) <= max_jump:
+                _join(parent, here, here - 1)
+            if r > 0:
+                up = here - cols
+                if c > 0 and valid[r - 1, c - 1] and abs(z - heights[r - 1, c - 1]) <= max_jump:
+                    _join(parent, here, up - 1)
+                if valid[r - 1, c] and abs(z - heights[r - 1, c]) <= max_jump:
+                    _join(parent, here, up)
+                if c + 1 < cols and valid[r - 1, c + 1] and abs(z - heights[r - 1, c + 1]) <= max_jump:
+                    _join(parent, here, up + 1)
+    labels = np.zeros((rows, cols), np.int64)
+    number = np.zeros(rows * cols, np.int64)
+    n = 0
+    for r in range(rows):
+        for c in range(cols):
+            if valid[r, c]:
+                root = _root(parent, r * cols + c)
+                if number[root] == 0:
+                    n += 1
+                    number[root] = n
+                labels[r, c] = number[root]
+    return labels, n
+
+
+def label_continuous(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarray, int]:
+    """Label surface patches: valid (finite) pixels joined where 8-neighbours differ by at most `max_jump_mm`.
+
+    A union-find over the grid, compiled by numba: no OpenCV call labels by the steps
+    between pixels rather than by a mask.
+
+    Returns
+    -------
+    labels : (H, W) int64 ndarray
+        0 for missing pixels, 1..n for the patches, numbered in raster order of their first pixel.
+    n : int
+    """
+    labels, n = _continuous_kernel(np.ascontiguousarray(heights, dtype=np.float64), float(max_jump_mm))
+    return labels, int(n)
