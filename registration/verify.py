@@ -28,8 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from scanner import compiled
 from scanner.calibration import Calibration
-from scanner.scan import grid_normals, pixel_coordinates
+from scanner.scan import grid_normals
 from scanner.shadows import Camera
 
 # Rays start this far above the posed model.
@@ -174,8 +175,10 @@ class PosedModel:
 
         heights = np.full(calibration.shape, np.nan)
         window = self.window(pose, calibration)
-        x, y = pixel_coordinates(calibration.shape, calibration)
-        x, y = x[window], y[window]
+        rows, cols = window
+        # the window's pixel coordinates only (as `scanner.scan.pixel_coordinates` gives them for the whole image)
+        x, y = np.meshgrid(np.arange(cols.start, cols.stop) * calibration.x_pitch_mm,
+                           np.arange(rows.start, rows.stop) * calibration.y_pitch_mm)
         if x.size == 0:
             return heights
         start = pose[2, 3] + self.radius_mm + RAY_MARGIN_MM
@@ -215,37 +218,54 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
         The floor the parts lie on; a model reaching below it is refused.
     """
     model_heights = model.heights(pose, calibration)
-    footprint = np.isfinite(model_heights)
-    judged = ndimage.binary_erosion(footprint, iterations=config.edge_px) if config.edge_px else footprint
-    scanned = np.isfinite(heights)
+    footprint_all = np.isfinite(model_heights)
+    # Every test below looks no farther from the footprint than `judged_margin_px`: it runs on that crop
+    # (the lines of sight to the camera, which reach farther, are followed on the whole scan).
+    crop = grown_window(model.window(pose, calibration), judged_margin_px(config), heights.shape)
+    scan, model_local, footprint = heights[crop], model_heights[crop], footprint_all[crop]
+    judged = compiled.erode(footprint, config.edge_px) if config.edge_px else footprint
+    scanned = np.isfinite(scan)
     measured = judged & scanned
-    difference = heights[measured] - model_heights[measured]
+    difference = scan[measured] - model_local[measured]
     agreeing = np.zeros(heights.shape, bool)
-    agreeing[measured] = np.abs(difference) <= config.agree_mm
+    agreeing[crop][measured] = np.abs(difference) <= config.agree_mm
     agree = int(agreeing.sum())
     above = int((difference > config.agree_mm).sum())
     below = int((difference < -config.agree_mm).sum())
-    edge = edge_heights(model_heights) if footprint.any() else None
+    edge = edge_heights(model_local) if footprint.any() else None
     unexplained = shadowed = 0
     if camera is not None:
-        unseen = expected_missing(heights, model_heights, calibration, config, camera)
+        unseen = expected_missing(heights, model_heights, calibration, config, camera)[crop]
         unexplained = int((judged & ~scanned & ~unseen).sum())
         # missing because something else, higher, stands in the camera's way or beside the outline:
         # it may lie on the part
-        others = np.where(footprint, np.nan, heights)
-        by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)
-        beside = beside_higher(heights, model_heights, footprint, config, edge)
+        others = np.where(footprint_all, np.nan, heights)
+        by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)[crop]
+        beside = beside_higher(scan, model_local, footprint, config, edge)
         shadowed = int((judged & ~scanned & (by_others | beside)).sum())
     n = max(agree + above + below + unexplained, 1)
-    continued = outline_continued(heights, model_heights, footprint, config, edge)
+    continued = outline_continued(scan, model_local, footprint, config, edge)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
     confidence, covered = agree / n, above / n
     sunk = max(0.0, floor_mm - model.lowest_mm(pose)) if floor_mm is not None else 0.0
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
                 and measured_fraction >= config.min_measured and continued <= config.max_continued
                 and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
-    return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint,
+    return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint_all,
                    model_heights, accepted, shadowed / max(int(judged.sum()), 1), sunk, agreeing)
+
+
+def judged_margin_px(config: VerifyConfig) -> int:
+    """How far from the footprint the depth check looks: the surfaces beside it that may overhang it (and the
+    pixels they may hide), the ring around its outline, the judged pixels' edge; one pixel more for the slopes."""
+    return max(2 * config.overhang_px, config.ring_gap_px + config.ring_px, config.edge_px) + 1
+
+
+def grown_window(window: tuple[slice, slice], margin_px: int, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """`window` grown by `margin_px` on every side, clipped to an image of `shape`."""
+    rows, cols = window
+    return (slice(max(0, rows.start - margin_px), min(shape[0], rows.stop + margin_px)),
+            slice(max(0, cols.start - margin_px), min(shape[1], cols.stop + margin_px)))
 
 
 def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration: Calibration,
@@ -257,9 +277,21 @@ def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration
     """
     occluders = np.fmax(heights, model_heights)
     hidden = camera.hidden(model_heights, occluders, calibration, margin_mm=config.agree_mm)
-    normals = grid_normals(model_heights, calibration)
+    footprint = np.isfinite(model_heights)
+    if not footprint.any():
+        return hidden
+    # the slopes need the footprint and one pixel round it
+    crop = grown_window(_bounding_window(footprint), 1, footprint.shape)
+    normals = grid_normals(model_heights[crop], calibration)
     grazing = np.minimum(normals[..., 2], normals @ camera.direction) < np.cos(np.radians(config.steep_deg))
-    return hidden | (grazing & np.isfinite(model_heights))
+    hidden[crop] |= grazing & footprint[crop]
+    return hidden
+
+
+def _bounding_window(mask: np.ndarray) -> tuple[slice, slice]:
+    """The smallest window holding every set pixel of a non-empty `mask`."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
 
 def edge_heights(model_heights: np.ndarray) -> np.ndarray:
@@ -279,10 +311,10 @@ def beside_higher(heights: np.ndarray, model_heights: np.ndarray, footprint: np.
     if not footprint.any():
         return np.zeros(footprint.shape, bool)
     edge = edge_heights(model_heights) if edge is None else edge
-    near = ndimage.binary_dilation(footprint, iterations=config.overhang_px) & ~footprint & np.isfinite(heights)
+    near = compiled.dilate(footprint, config.overhang_px) & ~footprint & np.isfinite(heights)
     higher = np.zeros(footprint.shape, bool)
     higher[near] = heights[near] > edge[near] + config.agree_mm
-    return ndimage.binary_dilation(higher, iterations=config.overhang_px) if higher.any() else higher
+    return compiled.dilate(higher, config.overhang_px) if higher.any() else higher
 
 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
@@ -291,8 +323,8 @@ def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint:
     (`edge`: `edge_heights(model_heights)`, if already at hand)."""
     if not footprint.any():
         return 0.0
-    inside = ndimage.binary_dilation(footprint, iterations=config.ring_gap_px) if config.ring_gap_px else footprint
-    around = ndimage.binary_dilation(inside, iterations=config.ring_px) & ~inside
+    inside = compiled.dilate(footprint, config.ring_gap_px)
+    around = compiled.dilate(inside, config.ring_px) & ~inside
     ring = around & np.isfinite(heights)
     if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0
