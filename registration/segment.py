@@ -146,9 +146,9 @@ class Candidate:
 class Regions:
     """The labels of a label image, with what the algorithms ask of each: area, bounding box, pixels.
 
-    A label image's pixels sorted once by label (stably, so each label's pixels stay in
-    raster order, as ``skimage.measure.regionprops``'s ``coords``) serve every label's
-    statistics; labels without pixels are left out.
+    A label image's pixels, sorted once by label when first asked for (stably, so each
+    label's pixels stay in raster order, as ``skimage.measure.regionprops``'s ``coords``),
+    serve every label's statistics; labels without pixels are left out.
 
     Parameters
     ----------
@@ -158,12 +158,10 @@ class Regions:
 
     def __init__(self, labels: np.ndarray):
         self.labels = labels
-        flat = labels.ravel()
-        self.areas = np.bincount(flat, minlength=1)
+        self.areas = np.bincount(labels.ravel(), minlength=1)
         self.present = np.flatnonzero(self.areas[1:]) + 1
-        self._order = np.argsort(flat, kind="stable")
-        self._starts = np.concatenate([[0], np.cumsum(self.areas)])
         self._slices = ndimage.find_objects(labels)
+        self._order = None
 
     def __iter__(self):
         return iter(self.present.tolist())
@@ -178,6 +176,9 @@ class Regions:
 
     def pixels(self, label: int) -> np.ndarray:
         """Flat indices of the label's pixels, in raster order."""
+        if self._order is None:
+            self._order = np.argsort(self.labels.ravel(), kind="stable")
+            self._starts = np.concatenate([[0], np.cumsum(self.areas)])
         return self._order[self._starts[label]:self._starts[label + 1]]
 
     def coords(self, label: int) -> np.ndarray:
@@ -187,6 +188,12 @@ class Regions:
     def values(self, image: np.ndarray, label: int) -> np.ndarray:
         """`image` at the label's pixels, in raster order."""
         return image.ravel()[self.pixels(label)]
+
+    def highest(self, image: np.ndarray) -> np.ndarray:
+        """(n + 1,) the largest value of `image` on each label (NaN left out; -inf where it has none)."""
+        top = np.full(self.areas.size, -np.inf)
+        np.fmax.at(top, self.labels.ravel(), image.ravel())
+        return top
 
     def wider_than(self, label: int, calibration: Calibration, limit_mm: float) -> bool:
         """Whether the label's largest extent (its Feret diameter) exceeds `limit_mm` (see `_wider_than`)."""
@@ -312,12 +319,11 @@ def label_regions(heights: np.ndarray, keep: np.ndarray, jump_mm: float) -> np.n
 def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig) -> int | None:
     """The label of the topmost part if it is whole: the highest label whose area is a part's; else None."""
     regions = Regions(labels)
-    best, best_top = None, -np.inf
-    for label in regions:
-        top = np.nanmax(regions.values(heights, label))
-        if top > best_top:
-            best, best_top = label, top
-    if best is not None and config.min_area_px <= regions.area(best) <= config.max_area_px:
+    if regions.present.size == 0:
+        return None
+    tops = regions.highest(heights)[regions.present]
+    best = int(regions.present[np.argmax(tops)])  # the first of equal tops, in label order
+    if tops.max() > -np.inf and config.min_area_px <= regions.area(best) <= config.max_area_px:
         return best
     return None
 

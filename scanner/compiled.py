@@ -14,8 +14,9 @@ code was written against, so that results are the same to the pixel:
 - `correlate_ring` sums a 3 × 3 integer kernel over a mask, zero outside (what
   `scipy.ndimage.correlate` does with ``mode="constant"``).
 
-Where no OpenCV call fits (labelling a height map by the height steps between
-neighbours, rather than a mask), one numba kernel does it: `label_continuous`.
+Where no OpenCV call fits, numba compiles the loop: labelling a height map by the
+height steps between neighbours rather than a mask (`label_continuous`), and following
+lines of sight up a column until something blocks them (`blocked_along_columns`).
 """
 
 from __future__ import annotations
@@ -145,47 +146,57 @@ def _root(parent, i):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _join(parent, a, b):  # pragma: no cover - compiled
-    a, b = _root(parent, a), _root(parent, b)
-    if a < b:  # the root is the earlier pixel, so that labels follow the raster order
-        parent[b] = a
-    elif b < a:
-        parent[a] = b
+def _merge(parent, root, j):  # pragma: no cover - compiled
+    """Join pixel `j`'s tree to the tree of `root` (or start from it, root < 0); the earlier pixel stays root."""
+    j = _root(parent, j)
+    if root < 0 or j == root:
+        return j
+    if j < root:
+        parent[root] = j
+        return j
+    parent[j] = root
+    return root
 
 
 @njit(cache=True)
 def _continuous_kernel(heights, max_jump):  # pragma: no cover - compiled
+    # Union-find in one raster scan over the neighbours already visited (W, NW, N, NE); every tree's root is
+    # its earliest pixel, so that numbering the roots in raster order numbers the patches by their first pixel.
+    # A missing (NaN) neighbour never passes the test: no comparison with NaN is true.
     rows, cols = heights.shape
-    valid = np.isfinite(heights)
+    z = heights.ravel()
     parent = np.arange(rows * cols, dtype=np.int32)
     for r in range(rows):
         for c in range(cols):
-            if not valid[r, c]:
+            i = r * cols + c
+            here = z[i]
+            if here != here:
                 continue
-            z, here = heights[r, c], r * cols + c
-            # the neighbours already visited: W, NW, N, NE
-            if c > 0 and valid[r, c - 1] and abs(z - heights[r, c - 1]) <= max_jump:
-                _join(parent, here, here - 1)
+            root = -1
+            if c > 0 and abs(here - z[i - 1]) <= max_jump:
+                root = _merge(parent, root, i - 1)
             if r > 0:
-                up = here - cols
-                if c > 0 and valid[r - 1, c - 1] and abs(z - heights[r - 1, c - 1]) <= max_jump:
-                    _join(parent, here, up - 1)
-                if valid[r - 1, c] and abs(z - heights[r - 1, c]) <= max_jump:
-                    _join(parent, here, up)
-                if c + 1 < cols and valid[r - 1, c + 1] and abs(z - heights[r - 1, c + 1]) <= max_jump:
-                    _join(parent, here, up + 1)
-    labels = np.zeros((rows, cols), np.int64)
-    number = np.zeros(rows * cols, np.int64)
+                up = i - cols
+                if c > 0 and abs(here - z[up - 1]) <= max_jump:
+                    root = _merge(parent, root, up - 1)
+                if abs(here - z[up]) <= max_jump:
+                    root = _merge(parent, root, up)
+                if c + 1 < cols and abs(here - z[up + 1]) <= max_jump:
+                    root = _merge(parent, root, up + 1)
+            if root >= 0:
+                parent[i] = root
+    labels = np.zeros(rows * cols, np.int64)
     n = 0
-    for r in range(rows):
-        for c in range(cols):
-            if valid[r, c]:
-                root = _root(parent, r * cols + c)
-                if number[root] == 0:
-                    n += 1
-                    number[root] = n
-                labels[r, c] = number[root]
-    return labels, n
+    for i in range(rows * cols):
+        if z[i] != z[i]:
+            continue
+        if parent[i] == i:
+            n += 1
+            labels[i] = n
+        else:  # the parent is earlier, its own parent already its root
+            parent[i] = parent[parent[i]]
+            labels[i] = labels[parent[i]]
+    return labels.reshape(rows, cols), n
 
 
 def label_continuous(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarray, int]:
@@ -202,3 +213,34 @@ def label_continuous(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarra
     """
     labels, n = _continuous_kernel(np.ascontiguousarray(heights, dtype=np.float64), float(max_jump_mm))
     return labels, int(n)
+
+
+@njit(cache=True)
+def _blocked_kernel(field, z, rise, margin, steps, toward_larger):  # pragma: no cover - compiled
+    rows, cols = z.shape
+    blocked = np.zeros((rows, cols), np.bool_)
+    for c in range(cols):
+        for r in range(rows):
+            if not z[r, c] < np.inf:
+                continue
+            for k in range(1, steps + 1):
+                other = r + k if toward_larger else r - k
+                if other < 0 or other >= rows:
+                    break
+                if field[other, c] > z[r, c] + k * rise + margin:
+                    blocked[r, c] = True
+                    break
+    return blocked
+
+
+def blocked_along_columns(field: np.ndarray, z: np.ndarray, rise: float, margin: float, steps: int,
+                          toward_larger_rows: bool) -> np.ndarray:
+    """(H, W) bool: pixels whose line of sight, rising `rise` per row along its column, passes under `field`.
+
+    Pixel (r, c) is blocked when, for some k in 1..`steps`, the row k away (toward larger
+    rows if `toward_larger_rows`, else smaller) has ``field > z + k * rise + margin``: the
+    same test, in the same arithmetic, as one whole-array comparison per k, but each line
+    stops at its first blocker. +inf in `z` tests nothing; -inf in `field` blocks nothing.
+    """
+    return _blocked_kernel(np.ascontiguousarray(field, dtype=np.float64), np.ascontiguousarray(z, dtype=np.float64),
+                           float(rise), float(margin), int(steps), bool(toward_larger_rows))

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import Calibration
+from .compiled import blocked_along_columns
 
 # Which run length, among the shadows on the camera's side, stands for the angle (see `estimate_camera`).
 SHADOW_PERCENTILE = 50
@@ -74,13 +75,8 @@ class Camera:
         lo, hi = (r0, min(heights.shape[0], r1 + steps)) if self.side > 0 else (max(0, r0 - steps), r1)
         field = np.where(np.isfinite(occluders[lo:hi, c0:c1]), occluders[lo:hi, c0:c1], -np.inf)
         z = np.where(np.isfinite(heights[lo:hi, c0:c1]), heights[lo:hi, c0:c1], np.inf)
-        local = np.zeros(z.shape, bool)
-        for k in range(1, min(steps, len(z) - 1) + 1):
-            if self.side > 0:   # the camera is toward +y: look at rows below (larger r)
-                local[:-k] |= field[k:] > z[:-k] + k * rise + margin_mm
-            else:
-                local[k:] |= field[:-k] > z[k:] + k * rise + margin_mm
-        hidden[lo:hi, c0:c1] = local
+        # the camera toward +y looks over the rows below (larger r)
+        hidden[lo:hi, c0:c1] = blocked_along_columns(field, z, rise, margin_mm, steps, self.side > 0)
         return hidden & np.isfinite(heights)
 
 
