@@ -209,7 +209,8 @@ def _members(chosen, n: int) -> np.ndarray:
 
 def in_labels(labels: np.ndarray, chosen) -> np.ndarray:
     """(H, W) bool: the pixels of `labels` whose label is one of `chosen` (``np.isin``, by a lookup table)."""
-    return _members(chosen, int(labels.max(initial=0)))[labels]
+    chosen = np.asarray(chosen, dtype=np.int64)
+    return _members(chosen, max(int(labels.max(initial=0)), int(chosen.max(initial=0))))[labels]
 
 
 def oversized_tops(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,

@@ -120,13 +120,14 @@ def erode(mask: np.ndarray, iterations: int = 1, shape: str = "cross") -> np.nda
 
 
 def max_filter(values: np.ndarray) -> np.ndarray:
-    """(H, W): the largest of each pixel's 3 × 3 neighbourhood; -inf entries and outside the image never win."""
-    return cv2.dilate(values, SQUARE)
+    """(H, W): the largest of each pixel's 3 × 3 neighbourhood, within the image."""
+    # a replicated border repeats pixels already in the neighbourhood: it changes no maximum
+    return cv2.dilate(values, SQUARE, borderType=cv2.BORDER_REPLICATE)
 
 
 def min_filter(values: np.ndarray) -> np.ndarray:
-    """(H, W): the smallest of each pixel's 3 × 3 neighbourhood; +inf entries and outside the image never win."""
-    return cv2.erode(values, SQUARE)
+    """(H, W): the smallest of each pixel's 3 × 3 neighbourhood, within the image."""
+    return cv2.erode(values, SQUARE, borderType=cv2.BORDER_REPLICATE)
 
 
 def correlate_ring(mask: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -6,12 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from skimage import measure
+from skimage import measure, morphology
 
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
-from registration.segment import (SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge, crop_window,
-                                  cut_below, depth_edges, label_regions, oversized_tops, reclaim_edges, segment_topmost)
+from registration.segment import (Regions, SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge,
+                                  crop_window, cut_below, depth_edges, in_labels, label_regions, oversized_tops,
+                                  reclaim_edges, segment_topmost)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
@@ -204,6 +205,49 @@ def test_label_regions_leave_out_pixels_not_kept():
     labels = label_regions(heights, keep, 1.0)
     assert (labels[~keep] == 0).all()
     assert labels.max() == 2
+
+
+def _random_heights(seed: int, count: int = 25):
+    """Seeded random height maps: rough slopes with steps and missing pixels, 1 to 40 px a side."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        shape = tuple(int(v) for v in rng.integers(1, 40, 2))
+        heights = rng.normal(0.0, 1.5, shape).cumsum(axis=int(rng.integers(0, 2)))
+        heights[rng.random(shape) < rng.random() * 0.4] = np.nan
+        yield heights
+
+
+def test_depth_edges_equal_the_pixel_by_pixel_reference_on_random_maps():
+    for heights in _random_heights(11):
+        np.testing.assert_array_equal(depth_edges(heights, 1.0), _expected_edges(heights, 1.0, missing_counts=False))
+
+
+def test_label_regions_equal_the_scikit_image_pipeline_on_random_maps():
+    """Edges dilated by skimage's 8-connected dilation, bridged, and the rest labelled 4-connected by skimage."""
+    rng = np.random.default_rng(12)
+    for heights in _random_heights(12):
+        keep = np.isfinite(heights) & (rng.random(heights.shape) < 0.95)
+        edges = depth_edges(np.where(keep, heights, np.nan), 2.0)
+        expected = measure.label(keep & ~matlab_bridge(morphology.dilation(edges, np.ones((3, 3), bool))),
+                                 connectivity=1)
+        np.testing.assert_array_equal(label_regions(heights, keep, 2.0), expected)
+
+
+def test_regions_tell_what_regionprops_tells():
+    rng = np.random.default_rng(13)
+    for heights in _random_heights(13, 10):
+        labels = measure.label(np.isfinite(heights), connectivity=1)
+        labels[labels == 2] = 0  # a label with no pixels is left out
+        regions = Regions(labels)
+        props = measure.regionprops(labels)
+        assert list(regions) == [r.label for r in props]
+        values = rng.normal(size=labels.shape)
+        for r in props:
+            assert regions.area(r.label) == r.area and regions.bbox(r.label) == r.bbox
+            np.testing.assert_array_equal(regions.coords(r.label), r.coords)
+            np.testing.assert_array_equal(regions.values(values, r.label), values[tuple(r.coords.T)])
+            assert regions.highest(values)[r.label] == values[tuple(r.coords.T)].max()
+        np.testing.assert_array_equal(in_labels(labels, [1, 3]), np.isin(labels, [1, 3]))
 
 
 # -- cut_below, crop_window ---------------------------------------------------------------------------------------------
@@ -406,6 +450,36 @@ def test_reclaim_edges_grows_back_over_the_same_surface_only():
     expected = np.zeros(heights.shape, bool)
     expected[2:10, 1:8] = True
     np.testing.assert_array_equal(grown, expected)
+
+
+def _rolled_reclaim(mask, heights, jump_mm, pixels=2):
+    """The plain reference: whole-array shifts by np.roll, which reach round the image's sides."""
+    grown = mask.copy()
+    for _ in range(pixels):
+        front = morphology.dilation(grown, np.ones((3, 3), bool)) & ~grown & np.isfinite(heights)
+        if not front.any():
+            break
+        close = np.zeros(heights.shape, bool)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr == dc == 0:
+                    continue
+                neighbour_in = np.roll(np.roll(grown, dr, axis=0), dc, axis=1)
+                neighbour_z = np.roll(np.roll(heights, dr, axis=0), dc, axis=1)
+                with np.errstate(invalid="ignore"):
+                    close |= neighbour_in & (np.abs(heights - neighbour_z) <= jump_mm)
+        grown |= front & close
+    return grown
+
+
+def test_reclaim_edges_equals_the_whole_array_reference_on_random_maps():
+    rng = np.random.default_rng(14)
+    for heights in _random_heights(14, 40):
+        mask = np.isfinite(heights) & (rng.random(heights.shape) < 0.2)
+        mask[:, -1] |= np.isfinite(heights[:, -1]) & (rng.random(heights.shape[0]) < 0.5)  # at a side: the roll
+        for pixels in (1, 2, 3):
+            np.testing.assert_array_equal(reclaim_edges(mask, heights, 1.0, pixels),
+                                          _rolled_reclaim(mask, heights, 1.0, pixels))
 
 
 # -- segment_topmost on scans -------------------------------------------------------------------------------------------

@@ -96,3 +96,20 @@ def test_spikes_holding_more_than_n_pixels_together_are_all_found(rng):
         expected[blob] = True
     np.testing.assert_array_equal(result.spikes, expected)
     assert result.top_mm == pytest.approx(lower_virtual_plane(heights, 100, 0.01))
+
+
+def test_lower_virtual_plane_equals_the_sorted_walk_on_random_maps():
+    """The plane from the (N+1)-th highest value (a partition) is the plane of the thesis's walk over sorted values."""
+    rng = np.random.default_rng(21)
+    for _ in range(30):
+        heights = np.round(rng.normal(20.0, 5.0, tuple(rng.integers(1, 40, 2))), 2)
+        heights[rng.random(heights.shape) < 0.3] = np.nan
+        if not np.isfinite(heights).any():
+            continue
+        n, step = int(rng.integers(1, 120)), 0.01
+        values = np.sort(heights[np.isfinite(heights)])[::-1]
+        if values.size <= n:
+            expected = values[-1]
+        else:
+            expected = values[0] - (np.floor((values[0] - values[n]) / step) + 1) * step
+        assert lower_virtual_plane(heights, n, step) == expected

@@ -207,3 +207,59 @@ def test_a_part_missing_beside_something_higher_is_shadowed(bolt, model, config)
     leaning[beside] = np.nanmax(clean.model_heights) + 5.0
     verdict = verify_pose(leaning, model, head_down, calibration, config, CAMERA)
     assert verdict.shadowed > config.max_doubt
+
+
+# -- the crop: verify_pose judges on the model's window grown by judged_margin_px ------------------------------------
+def _full_image_verdict(heights, model, pose, calibration, config, camera):
+    """The plain reference: every test on the whole image, with scipy's morphology (verify_pose before the crop)."""
+    from scipy import ndimage
+
+    from registration.verify import edge_heights
+
+    model_heights = model.heights(pose, calibration)
+    footprint = np.isfinite(model_heights)
+    judged = ndimage.binary_erosion(footprint, iterations=config.edge_px)
+    scanned = np.isfinite(heights)
+    measured = judged & scanned
+    difference = heights[measured] - model_heights[measured]
+    agree = int((np.abs(difference) <= config.agree_mm).sum())
+    above, below = int((difference > config.agree_mm).sum()), int((difference < -config.agree_mm).sum())
+    edge = edge_heights(model_heights)
+    occluders = np.fmax(heights, model_heights)
+    from scanner.scan import grid_normals
+    normals = grid_normals(model_heights, calibration)
+    grazing = np.minimum(normals[..., 2], normals @ camera.direction) < np.cos(np.radians(config.steep_deg))
+    unseen = camera.hidden(model_heights, occluders, calibration, margin_mm=config.agree_mm) | (grazing & footprint)
+    unexplained = int((judged & ~scanned & ~unseen).sum())
+    by_others = camera.hidden(model_heights, np.where(footprint, np.nan, heights), calibration,
+                              margin_mm=config.agree_mm)
+    near = ndimage.binary_dilation(footprint, iterations=config.overhang_px) & ~footprint & scanned
+    higher = np.zeros(footprint.shape, bool)
+    higher[near] = heights[near] > edge[near] + config.agree_mm
+    beside = ndimage.binary_dilation(higher, iterations=config.overhang_px)
+    shadowed = int((judged & ~scanned & (by_others | beside)).sum())
+    inside = ndimage.binary_dilation(footprint, iterations=config.ring_gap_px)
+    around = ndimage.binary_dilation(inside, iterations=config.ring_px) & ~inside
+    ring = around & scanned
+    continued = 0.0 if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1) \
+        else float((np.abs(heights[ring] - edge[ring]) <= config.agree_mm).mean())
+    n = max(agree + above + below + unexplained, 1)
+    return {"confidence": agree / n, "covered": above / n, "violated": below / n, "unexplained": unexplained / n,
+            "continued": continued, "measured": float(measured.sum()) / max(int(judged.sum()), 1),
+            "shadowed": shadowed / max(int(judged.sum()), 1)}
+
+
+@pytest.mark.parametrize("x, y, yaw, dx", [(50.0, 50.0, 20.0, 0.0), (50.0, 50.0, 20.0, 2.5), (4.0, 96.0, 60.0, 0.0),
+                                           (97.0, 3.0, 110.0, 1.0)])
+def test_verdict_on_the_crop_equals_the_whole_image_reference(bolt, model, config, x, y, yaw, dx):
+    """Free bolts, one shifted off its place, and bolts at the scan's corners (their window clipped), with a
+    second bolt beside them to shadow and cover."""
+    truth = lying_pose(bolt.mesh, x, y, yaw)
+    other = lying_pose(bolt.mesh, x + 12.0 * (1 if x < 50 else -1), y, yaw + 70.0)
+    _, heights, calibration = _scan(bolt, [truth, other], IVC3DConfig())
+    pose = truth.copy()
+    pose[0, 3] += dx
+    verdict = verify_pose(heights, model, pose, calibration, config, CAMERA)
+    expected = _full_image_verdict(heights, model, pose, calibration, config, CAMERA)
+    assert {key: getattr(verdict, key) for key in expected} == expected
+    np.testing.assert_array_equal(verdict.footprint, np.isfinite(model.heights(pose, calibration)))
