@@ -392,24 +392,23 @@ def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels:
     edge stay out.
     """
     grown = mask.copy()
-    shape = heights.shape
+    rows_n, cols_n = heights.shape
     for _ in range(pixels):
         front = compiled.dilate(grown, shape="square") & ~grown & np.isfinite(heights)
         rows, cols = np.nonzero(front)
         if rows.size == 0:
             break
-        close = np.zeros(rows.size, bool)
-        here = heights[rows, cols]
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                if dr == dc == 0:
-                    continue
-                # the neighbour as np.roll reaches it: across the image's sides, around to the other side
-                r, c = (rows - dr) % shape[0], (cols - dc) % shape[1]
-                with np.errstate(invalid="ignore"):
-                    close |= grown[r, c] & (np.abs(here - heights[r, c]) <= jump_mm)
+        # each front pixel's 8 neighbours as np.roll reaches them: across the image's sides, round to the other side
+        r = (rows[None] - _NEIGHBOURS[:, :1]) % rows_n
+        c = (cols[None] - _NEIGHBOURS[:, 1:]) % cols_n
+        with np.errstate(invalid="ignore"):
+            close = (grown[r, c] & (np.abs(heights[rows, cols][None] - heights[r, c]) <= jump_mm)).any(axis=0)
         grown[rows[close], cols[close]] = True
     return grown
+
+
+# (row, col) offsets of the 8 neighbours
+_NEIGHBOURS = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)])
 
 
 def segment_topmost(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,

@@ -96,13 +96,11 @@ def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: 
     """
     valid = np.isfinite(heights)
     # runs of missing pixels along each column, bounded by measured pixels at both ends
-    step = np.diff(valid.astype(np.int8), axis=0)
-    starts_r, starts_c = np.nonzero(step == -1)      # row r valid, row r + 1 missing
-    stops_r, stops_c = np.nonzero(step == 1)         # row r missing, row r + 1 valid
+    step = np.diff(valid.astype(np.int8), axis=0).T  # columns first: the keys below come out sorted
+    starts_c, starts_r = np.nonzero(step == -1)      # row r valid, row r + 1 missing
+    stops_c, stops_r = np.nonzero(step == 1)         # row r missing, row r + 1 valid
     start_key = starts_c * heights.shape[0] + starts_r
     stop_key = stops_c * heights.shape[0] + stops_r
-    order_start, order_stop = np.argsort(start_key), np.argsort(stop_key)
-    start_key, stop_key = start_key[order_start], stop_key[order_stop]
     # each run ends at the first stop after its start, in the same column
     ends = np.searchsorted(stop_key, start_key)
     inside = ends < len(stop_key)
