@@ -220,17 +220,15 @@ def label_continuous(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarra
 def _blocked_kernel(field, z, rise, margin, steps, toward_larger):  # pragma: no cover - compiled
     rows, cols = z.shape
     blocked = np.zeros((rows, cols), np.bool_)
-    for c in range(cols):
-        for r in range(rows):
-            if not z[r, c] < np.inf:
-                continue
-            for k in range(1, steps + 1):
-                other = r + k if toward_larger else r - k
-                if other < 0 or other >= rows:
-                    break
-                if field[other, c] > z[r, c] + k * rise + margin:
+    for r in range(rows):
+        for k in range(1, steps + 1):
+            other = r + k if toward_larger else r - k
+            if other < 0 or other >= rows:
+                break
+            lift = k * rise
+            for c in range(cols):  # along the row: memory order
+                if field[other, c] > z[r, c] + lift + margin:
                     blocked[r, c] = True
-                    break
     return blocked
 
 
@@ -240,8 +238,8 @@ def blocked_along_columns(field: np.ndarray, z: np.ndarray, rise: float, margin:
 
     Pixel (r, c) is blocked when, for some k in 1..`steps`, the row k away (toward larger
     rows if `toward_larger_rows`, else smaller) has ``field > z + k * rise + margin``: the
-    same test, in the same arithmetic, as one whole-array comparison per k, but each line
-    stops at its first blocker. +inf in `z` tests nothing; -inf in `field` blocks nothing.
+    same test, in the same arithmetic, as one whole-array comparison per k, without the
+    temporary arrays. +inf in `z` tests nothing; -inf in `field` blocks nothing.
     """
     return _blocked_kernel(np.ascontiguousarray(field, dtype=np.float64), np.ascontiguousarray(z, dtype=np.float64),
                            float(rise), float(margin), int(steps), bool(toward_larger_rows))

@@ -64,20 +64,23 @@ class Camera:
         (H, W) bool ndarray
         """
         hidden = np.zeros(heights.shape, bool)
-        rows, cols = np.nonzero(np.isfinite(heights))
+        tested = np.isfinite(heights)
+        rows, cols = np.flatnonzero(tested.any(axis=1)), np.flatnonzero(tested.any(axis=0))
         if rows.size == 0:
             return hidden
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
         rise = calibration.y_pitch_mm / math.tan(math.radians(self.triangulation_angle_deg))  # mm per row
-        reach = float(np.nanmax(occluders)) - float(np.nanmin(heights[rows, cols])) if np.isfinite(occluders).any() else 0
+        highest = np.fmax.reduce(occluders, axis=None)  # NaN only if nothing can block
+        reach = float(highest) - float(np.nanmin(heights[r0:r1, c0:c1])) if not np.isnan(highest) else 0
         steps = int(min(heights.shape[0], max(0, math.ceil(reach / rise))))
         # only the rows of the tested surface and those between it and the camera matter
-        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
         lo, hi = (r0, min(heights.shape[0], r1 + steps)) if self.side > 0 else (max(0, r0 - steps), r1)
         field = np.where(np.isfinite(occluders[lo:hi, c0:c1]), occluders[lo:hi, c0:c1], -np.inf)
-        z = np.where(np.isfinite(heights[lo:hi, c0:c1]), heights[lo:hi, c0:c1], np.inf)
+        z = np.where(tested[lo:hi, c0:c1], heights[lo:hi, c0:c1], np.inf)
         # the camera toward +y looks over the rows below (larger r)
-        hidden[lo:hi, c0:c1] = blocked_along_columns(field, z, rise, margin_mm, steps, self.side > 0)
-        return hidden & np.isfinite(heights)
+        hidden[lo:hi, c0:c1] = blocked_along_columns(field, z, rise, margin_mm, steps, self.side > 0) \
+            & tested[lo:hi, c0:c1]
+        return hidden
 
 
 def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: float = 3.0,
