@@ -23,6 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from scanner import compiled
+from scanner.compiled import in_labels
 from scanner.calibration import Calibration
 from scanner.spikes import continuous_components, lower_virtual_plane
 
@@ -198,19 +199,6 @@ class Regions:
     def wider_than(self, label: int, calibration: Calibration, limit_mm: float) -> bool:
         """Whether the label's largest extent (its Feret diameter) exceeds `limit_mm` (see `_wider_than`)."""
         return _wider_than(self.bbox(label), lambda: self.coords(label), calibration, limit_mm)
-
-
-def _members(chosen, n: int) -> np.ndarray:
-    """(n + 1,) bool table of the labels in `chosen`: indexed by a label image, the mask of their pixels."""
-    table = np.zeros(n + 1, bool)
-    table[np.asarray(chosen, dtype=np.int64)] = True
-    return table
-
-
-def in_labels(labels: np.ndarray, chosen) -> np.ndarray:
-    """(H, W) bool: the pixels of `labels` whose label is one of `chosen` (``np.isin``, by a lookup table)."""
-    chosen = np.asarray(chosen, dtype=np.int64)
-    return _members(chosen, max(int(labels.max(initial=0)), int(chosen.max(initial=0))))[labels]
 
 
 def oversized_tops(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
@@ -506,4 +494,4 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
-           "crop_window", "cut_below", "depth_edges", "in_labels", "label_regions", "oversized_tops", "segment_topmost"]
+           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "segment_topmost"]

@@ -84,6 +84,18 @@ def label_with_stats(mask: np.ndarray, connectivity: int = 4) -> tuple[np.ndarra
     return labels, n, area.astype(np.int64), boxes
 
 
+def in_labels(labels: np.ndarray, chosen, n: int | None = None) -> np.ndarray:
+    """(H, W) bool: the pixels of `labels` whose label is one of `chosen`, as ``np.isin`` but by a lookup table.
+
+    `n`, the largest label, if known (else read off `labels`).
+    """
+    chosen = np.asarray(chosen, dtype=np.int64)
+    n = int(labels.max(initial=0)) if n is None else n
+    table = np.zeros(max(n, int(chosen.max(initial=0))) + 1, bool)
+    table[chosen] = True
+    return table[labels]
+
+
 def _first_pixel_order(labels: np.ndarray, n: int) -> np.ndarray | None:
     """The relabelling table that numbers OpenCV's labels by their first pixel, or None if they are so already
     (as its sequential 4-connected labelling leaves them: each new label, read in raster order, is one more
@@ -104,7 +116,10 @@ def _raster_order(labels: np.ndarray, n: int) -> np.ndarray:
 
 
 def dilate(mask: np.ndarray, iterations: int = 1, shape: str = "cross") -> np.ndarray:
-    """(H, W) bool: `mask` dilated `iterations` times by a 3 × 3 cross or square; outside the image is background."""
+    """(H, W) bool: `mask` dilated `iterations` times by a 3 × 3 cross or square; outside the image is background.
+
+    No iterations leave the mask as it is (where scipy's ``iterations=0`` would repeat until nothing changes).
+    """
     if iterations <= 0:
         return mask.copy()
     return cv2.dilate(_as_u8(mask), _KERNELS[shape], iterations=iterations).view(bool)

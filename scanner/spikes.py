@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compiled import label_continuous
+from .compiled import in_labels, label_continuous
 
 
 @dataclass(frozen=True)
@@ -118,12 +118,12 @@ def find_spikes(heights: np.ndarray, plane_mm: float, min_jump_mm: float, max_sp
     small = small[small > 0]
     is_spike = np.zeros(n + 1, bool)
     if small.size:  # only patches small enough to be spikes need their median
-        in_small = _members(small, n)[labels]
+        in_small = in_labels(labels, small, n)
         highest = np.full(n + 1, -np.inf)
         np.fmax.at(highest, labels[in_small], heights[in_small])  # fmax: removed spikes are NaN by now
         maybe = small[highest[small] > plane_mm]
         if maybe.size:  # a few patches: their pixels, gathered once
-            chosen = _members(maybe, n)[labels]
+            chosen = in_labels(labels, maybe, n)
             values, owners = heights[chosen], labels[chosen]
             for label in maybe:
                 is_spike[label] = np.nanmedian(values[owners == label]) > plane_mm
@@ -141,13 +141,6 @@ def continuous_components(heights: np.ndarray, max_jump_mm: float) -> tuple[np.n
     n : int
     """
     return label_continuous(heights, max_jump_mm)
-
-
-def _members(chosen: np.ndarray, n: int) -> np.ndarray:
-    """(n + 1,) bool table of the labels in `chosen`: indexed by a label image, the mask of their pixels."""
-    table = np.zeros(n + 1, bool)
-    table[chosen] = True
-    return table
 
 
 def find_small_blobs(heights: np.ndarray, min_blob_px: int, max_jump_mm: float,

@@ -11,9 +11,10 @@ from skimage import measure, morphology
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.segment import (Regions, SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge,
-                                  crop_window, cut_below, depth_edges, in_labels, label_regions, oversized_tops,
+                                  crop_window, cut_below, depth_edges, label_regions, oversized_tops,
                                   reclaim_edges, segment_topmost)
 from scanner.calibration import Calibration
+from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 
