@@ -1,4 +1,4 @@
-"""Compiled loops on the pixel grid: OpenCV's labelling and morphology, and one numba kernel.
+"""Compiled loops on the pixel grid: OpenCV's labelling and morphology, and numba where OpenCV has no call.
 
 The segmentation, the spike removal and the depth check make many passes over small
 masks (200 × 200 px or less). numpy, scipy.ndimage and scikit-image do each pass in C
@@ -57,33 +57,6 @@ def label(mask: np.ndarray, connectivity: int = 4) -> tuple[np.ndarray, int]:
     return _raster_order(labels, n - 1), n - 1
 
 
-def label_with_stats(mask: np.ndarray, connectivity: int = 4) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
-    """`label`, with every component's area and bounding box.
-
-    Returns
-    -------
-    labels : (H, W) int32 ndarray
-    n : int
-    areas : (n + 1,) int ndarray
-        Pixels of each label (index 0: the background).
-    boxes : (n + 1, 4) int ndarray
-        (min_row, min_col, max_row + 1, max_col + 1) of each label, as skimage's ``bbox``.
-    """
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(
-        _as_u8(mask), connectivity=connectivity,
-        ltype=cv2.CV_32S)
-    n = count - 1
-    order = _first_pixel_order(labels, n)
-    if order is not None:
-        labels = order[labels]
-        inverse = np.empty_like(order)
-        inverse[order] = np.arange(order.size, dtype=order.dtype)
-        stats = stats[inverse]
-    x, y, w, h, area = stats.T
-    boxes = np.stack([y, x, y + h, x + w], axis=1)
-    return labels, n, area.astype(np.int64), boxes
-
-
 def in_labels(labels: np.ndarray, chosen, n: int | None = None) -> np.ndarray:
     """(H, W) bool: the pixels of `labels` whose label is one of `chosen`, as ``np.isin`` but by a lookup table.
 
@@ -101,7 +74,7 @@ def _first_pixel_order(labels: np.ndarray, n: int) -> np.ndarray | None:
     (as its sequential 4-connected labelling leaves them: each new label, read in raster order, is one more
     than the largest before it)."""
     flat = labels.ravel()
-    if n < 2 or np.diff(np.maximum.accumulate(flat)).max(initial=0) <= 1:
+    if n < 2 or np.diff(np.maximum.accumulate(flat), prepend=0).max(initial=0) <= 1:
         return None
     _, first = np.unique(flat, return_index=True)  # first pixel of labels 0..n (all present)
     rank = np.argsort(np.argsort(first[1:], kind="stable"), kind="stable")
