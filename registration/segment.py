@@ -300,9 +300,19 @@ def bridge(mask: np.ndarray) -> np.ndarray:
 
 
 def label_regions(heights: np.ndarray, keep: np.ndarray, jump_mm: float) -> np.ndarray:
-    """Label the kept pixels once depth edges (dilated by a pixel, then bridged) have split them."""
+    """Label the kept pixels once depth edges (dilated by a pixel, then bridged) have split them.
+
+    Only the kept pixels' bounding box and two pixels round it are looked at: an edge is
+    a kept pixel, its dilation reaches one pixel out, and the bridge reads one more.
+    """
+    labels = np.zeros(keep.shape, np.int32)
+    if not keep.any():
+        return labels
+    crop = compiled.bounding_window(keep, 2)
+    heights, keep = heights[crop], keep[crop]
     edges = bridge(compiled.dilate(depth_edges(np.where(keep, heights, np.nan), jump_mm), shape="square"))
-    return compiled.label(keep & ~edges, connectivity=4)[0]
+    labels[crop] = compiled.label(keep & ~edges, connectivity=4)[0]
+    return labels
 
 
 def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig) -> int | None:

@@ -281,17 +281,11 @@ def expected_missing(heights: np.ndarray, model_heights: np.ndarray, calibration
     if not footprint.any():
         return hidden
     # the slopes need the footprint and one pixel round it
-    crop = grown_window(_bounding_window(footprint), 1, footprint.shape)
+    crop = compiled.bounding_window(footprint, 1)
     normals = grid_normals(model_heights[crop], calibration)
     grazing = np.minimum(normals[..., 2], normals @ camera.direction) < np.cos(np.radians(config.steep_deg))
     hidden[crop] |= grazing & footprint[crop]
     return hidden
-
-
-def _bounding_window(mask: np.ndarray) -> tuple[slice, slice]:
-    """The smallest window holding every set pixel of a non-empty `mask`."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
 
 def edge_heights(model_heights: np.ndarray) -> np.ndarray:

@@ -69,6 +69,14 @@ def in_labels(labels: np.ndarray, chosen, n: int | None = None) -> np.ndarray:
     return table[labels]
 
 
+def bounding_window(mask: np.ndarray, margin_px: int = 0) -> tuple[slice, slice]:
+    """The bounding box of a non-empty `mask`, grown by `margin_px` on every side and clipped to the image:
+    the window the work on a mask's pixels and their neighbours can be cropped to."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return (slice(max(0, rows[0] - margin_px), min(mask.shape[0], rows[-1] + 1 + margin_px)),
+            slice(max(0, cols[0] - margin_px), min(mask.shape[1], cols[-1] + 1 + margin_px)))
+
+
 def _first_pixel_order(labels: np.ndarray, n: int) -> np.ndarray | None:
     """The relabelling table that numbers OpenCV's labels by their first pixel, or None if they are so already
     (as its sequential 4-connected labelling leaves them: each new label, read in raster order, is one more

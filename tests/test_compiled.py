@@ -152,3 +152,18 @@ def test_blocked_along_columns_is_the_whole_array_loop(toward_larger):
                 expected[k:] |= field[:-k] > z[k:] + k * rise + margin
         np.testing.assert_array_equal(compiled.blocked_along_columns(field, z, rise, margin, steps, toward_larger),
                                       expected)
+
+
+def test_bounding_window_holds_the_mask_and_its_margin_within_the_image():
+    mask = np.zeros((10, 12), bool)
+    mask[3, 4] = mask[6, 9] = True
+    assert compiled.bounding_window(mask) == (slice(3, 7), slice(4, 10))
+    assert compiled.bounding_window(mask, 2) == (slice(1, 9), slice(2, 12))
+    assert compiled.bounding_window(mask, 5) == (slice(0, 10), slice(0, 12))
+
+
+def test_in_labels_is_isin():
+    rng = np.random.default_rng(9)
+    labels = rng.integers(0, 7, (15, 20))
+    for chosen in ([], [3], [1, 5, 6], [2, 40]):
+        np.testing.assert_array_equal(compiled.in_labels(labels, chosen), np.isin(labels, chosen))

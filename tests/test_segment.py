@@ -226,8 +226,10 @@ def test_depth_edges_equal_the_pixel_by_pixel_reference_on_random_maps():
 def test_label_regions_equal_the_scikit_image_pipeline_on_random_maps():
     """Edges dilated by skimage's 8-connected dilation, bridged, and the rest labelled 4-connected by skimage."""
     rng = np.random.default_rng(12)
-    for heights in _random_heights(12):
+    for heights in _random_heights(12, 40):
         keep = np.isfinite(heights) & (rng.random(heights.shape) < 0.95)
+        if rng.random() < 0.5:  # a band of the map only, as oversized_tops labels
+            keep &= heights > np.nanpercentile(heights, 70) if np.isfinite(heights).any() else keep
         edges = depth_edges(np.where(keep, heights, np.nan), 2.0)
         expected = measure.label(keep & ~matlab_bridge(morphology.dilation(edges, np.ones((3, 3), bool))),
                                  connectivity=1)
