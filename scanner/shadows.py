@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import Calibration
+from .compiled import blocked_along_columns
 
 # Which run length, among the shadows on the camera's side, stands for the angle (see `estimate_camera`).
 SHADOW_PERCENTILE = 50
@@ -63,25 +64,23 @@ class Camera:
         (H, W) bool ndarray
         """
         hidden = np.zeros(heights.shape, bool)
-        rows, cols = np.nonzero(np.isfinite(heights))
+        tested = np.isfinite(heights)
+        rows, cols = np.flatnonzero(tested.any(axis=1)), np.flatnonzero(tested.any(axis=0))
         if rows.size == 0:
             return hidden
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
         rise = calibration.y_pitch_mm / math.tan(math.radians(self.triangulation_angle_deg))  # mm per row
-        reach = float(np.nanmax(occluders)) - float(np.nanmin(heights[rows, cols])) if np.isfinite(occluders).any() else 0
+        highest = np.fmax.reduce(occluders, axis=None)  # NaN only if nothing can block
+        reach = float(highest) - float(np.nanmin(heights[r0:r1, c0:c1])) if not np.isnan(highest) else 0
         steps = int(min(heights.shape[0], max(0, math.ceil(reach / rise))))
         # only the rows of the tested surface and those between it and the camera matter
-        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
         lo, hi = (r0, min(heights.shape[0], r1 + steps)) if self.side > 0 else (max(0, r0 - steps), r1)
         field = np.where(np.isfinite(occluders[lo:hi, c0:c1]), occluders[lo:hi, c0:c1], -np.inf)
-        z = np.where(np.isfinite(heights[lo:hi, c0:c1]), heights[lo:hi, c0:c1], np.inf)
-        local = np.zeros(z.shape, bool)
-        for k in range(1, min(steps, len(z) - 1) + 1):
-            if self.side > 0:   # the camera is toward +y: look at rows below (larger r)
-                local[:-k] |= field[k:] > z[:-k] + k * rise + margin_mm
-            else:
-                local[k:] |= field[:-k] > z[k:] + k * rise + margin_mm
-        hidden[lo:hi, c0:c1] = local
-        return hidden & np.isfinite(heights)
+        z = np.where(tested[lo:hi, c0:c1], heights[lo:hi, c0:c1], np.inf)
+        # the camera toward +y looks over the rows below (larger r)
+        hidden[lo:hi, c0:c1] = blocked_along_columns(field, z, rise, margin_mm, steps, self.side > 0) \
+            & tested[lo:hi, c0:c1]
+        return hidden
 
 
 def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: float = 3.0,
@@ -100,13 +99,11 @@ def estimate_camera(heights: np.ndarray, calibration: Calibration, min_step_mm: 
     """
     valid = np.isfinite(heights)
     # runs of missing pixels along each column, bounded by measured pixels at both ends
-    step = np.diff(valid.astype(np.int8), axis=0)
-    starts_r, starts_c = np.nonzero(step == -1)      # row r valid, row r + 1 missing
-    stops_r, stops_c = np.nonzero(step == 1)         # row r missing, row r + 1 valid
+    step = np.diff(valid.astype(np.int8), axis=0).T  # columns first: the keys below come out sorted
+    starts_c, starts_r = np.nonzero(step == -1)      # row r valid, row r + 1 missing
+    stops_c, stops_r = np.nonzero(step == 1)         # row r missing, row r + 1 valid
     start_key = starts_c * heights.shape[0] + starts_r
     stop_key = stops_c * heights.shape[0] + stops_r
-    order_start, order_stop = np.argsort(start_key), np.argsort(stop_key)
-    start_key, stop_key = start_key[order_start], stop_key[order_stop]
     # each run ends at the first stop after its start, in the same column
     ends = np.searchsorted(stop_key, start_key)
     inside = ends < len(stop_key)
