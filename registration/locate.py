@@ -275,11 +275,7 @@ class Locator:
             for grouping in (candidate.mask, candidate.alternative):  # algorithm 2's grouping if the first fails
                 if grouping is None or accepted:
                     continue
-                with timer("ncc"):
-                    hypotheses = self.rough(state, grouping)
-                with timer("icp"):
-                    found, found_accepted, found_score = self.refine_and_verify(state, candidate, hypotheses,
-                                                                                grouping)
+                found, found_accepted, found_score = self.search(state, candidate, grouping, timer)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
                     estimate, accepted, explained, score = found, found_accepted, grouping, found_score
             if accepted and self.turnovers is not None:
@@ -340,10 +336,35 @@ class Locator:
         x, y = pixel_coordinates(scan.shape, scan.calibration)
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
-    def rough(self, state: ScanState, grouping: np.ndarray) -> list[Hypothesis]:
-        """NCC rough poses of the candidate pixels `grouping`."""
+    def search(self, state: ScanState, candidate: Candidate, grouping: np.ndarray,
+               timer: "StageTimer") -> tuple[PoseEstimate | None, bool, float]:
+        """Rough poses of `grouping`, refined and verified (`refine_and_verify`).
+
+        With the view tree's search (``rough.search="tree"``), the exhaustive search is
+        run too where the tree's best pose is not one the scan agrees with surely
+        (`VerifyConfig.sure_confidence`), and the better of the two kept.
+        """
+        with timer("ncc"):
+            hypotheses = self.rough(state, grouping)
+        with timer("icp"):
+            found = self.refine_and_verify(state, candidate, hypotheses, grouping)
+        estimate, accepted, _ = found
+        if self.index.tree is None or (accepted and estimate.confidence >= self.config.verify.sure_confidence):
+            return found
+        with timer("ncc"):
+            tried = {h.template for h in hypotheses}
+            more = [h for h in self.rough(state, grouping, exhaustive=True) if h.template not in tried]
+        with timer("icp"):
+            other = self.refine_and_verify(state, candidate, more, grouping)
+        if other[0] is not None and (found[0] is None or (other[1], other[2]) > (found[1], found[2])):
+            return other
+        return found
+
+    def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False) -> list[Hypothesis]:
+        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search if asked)."""
         searchable = np.isfinite(state.heights) & ~state.exclude
-        return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, self.config.rough,
+        config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
+        return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, config,
                            distance=self.rotation_distance)
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
