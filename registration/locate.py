@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import ndimage
+from scanner import compiled
 
 from database.store import TemplateDatabase
 from scanner.pile import Bin
@@ -185,7 +185,7 @@ class ScanState:
 
     def set_aside(self, mask: np.ndarray, margin_px: int) -> None:
         """Leave `mask` (and `margin_px` around it) out of the search for further parts."""
-        self.exclude |= ndimage.binary_dilation(mask, iterations=margin_px)
+        self.exclude |= compiled.dilate(mask, margin_px)
 
 
 def turnovers(mesh, symmetry) -> np.ndarray | None:
@@ -432,7 +432,7 @@ class Locator:
         if not footprint.any():
             return np.zeros((0, 3))
         heights = state.heights[window]
-        near = ndimage.binary_dilation(footprint, iterations=self.config.source_margin_px)
+        near = compiled.dilate(footprint, self.config.source_margin_px)
         close = (near & np.isfinite(heights) & ~state.exclude[window]
                  & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
