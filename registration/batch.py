@@ -17,16 +17,37 @@ empties it. `read_results` skips, and reports, a last line without its newline.
 
 Each record names the bytes it was made from (``scan_sha256``, ``scan_bytes``), so that
 an evaluation against the ground truth of another scene of the same name is refused.
+
+Scans in parallel (``workers`` > 1, ``binpick locate --workers N``): N worker processes,
+each loading the database once from its file (memory-mapped: the templates' pages are
+shared through the page cache) and building its own `Locator` with the same config,
+each pinned to ``threads`` threads (`registration.threads`). The processes are forked
+from a fork server, a clean process that imported binpick once (``forkserver``, with
+this module preloaded; ``spawn`` where there is none), never from this process
+(``fork``): a child forked from a process that has located holds copies of Open3D's TBB
+and OpenCV's thread pools without their threads, and can hang in them. As with any
+`multiprocessing` start but ``fork``, a script that runs a batch with several workers
+keeps its own work under ``if __name__ == "__main__":``. Records come back to this process,
+which alone holds the results file and writes them in input order, a whole line at a
+time, as with one worker: the same scans give the same lines. A scan that kills its
+worker process (a crash inside a library, the kernel's out-of-memory killer) is located
+once more alone in a fresh process; if that dies too, the scan gets an error record,
+and the batch goes on with a fresh pool.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import multiprocessing
+import os
 import warnings
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 from database.store import DatabaseError
 from scanner.calibration import Calibration, CalibrationError
@@ -34,7 +55,8 @@ from scanner.files import JsonLinesWriter, read_json_lines, refuse_inputs_as_out
 from scanner.io import IMAGE_SUFFIXES, SCAN_SUFFIXES, calibration_path, read_scan
 from scanner.scan import ScanError
 
-from .locate import LocateResult, Locator
+from .locate import LocateConfig, LocateResult, Locator
+from .threads import DEFAULT_THREADS, MAX_WORKERS_PER_CORE, check_threads, max_workers, pin_threads
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +66,13 @@ NOT_SCANS = (".view.png", ".overlay.png", ".montage.png")
 NAMED_ERRORS = (ScanError, CalibrationError, DatabaseError)
 # Read a scan file this many bytes at a time for its digest.
 DIGEST_CHUNK = 1 << 20
+# Scans handed to each worker process ahead of the one it locates: it never waits for the next,
+# and the records held back for input order stay few.
+SCANS_AHEAD_PER_WORKER = 2
+# How worker processes are started, the first that is available (see the module's description).
+WORKER_START_METHODS = ("forkserver", "spawn")
+# What the fork server imports before it forks the first worker: all a worker needs.
+WORKER_PRELOAD = ["registration.batch"]
 
 
 @dataclass
@@ -182,7 +211,8 @@ def locate_one(path: Path, locator: Locator, calibration: Calibration | None = N
 
 
 def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibration: Calibration | None = None,
-                 overlay_dir: str | Path | None = None, progress=None) -> BatchSummary:
+                 overlay_dir: str | Path | None = None, progress=None, workers: int = 1,
+                 threads: int = DEFAULT_THREADS) -> BatchSummary:
     """Locate parts in every scan of `paths`, writing one JSON line per scan to `out` as it finishes.
 
     Parameters
@@ -196,23 +226,149 @@ def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibrati
     overlay_dir : str or Path, optional
         Where to write a picture of each scan's result (``NAME.overlay.png``).
     progress : callable, optional
-        Called with each finished record (a progress bar's update).
+        Called with each record as it is written (a progress bar's update).
+    workers : int
+        Scans located at once, each in its own process (1: here, by `locator` itself).
+        More than one needs a `locator` whose database was loaded from a file: each
+        worker loads it from there and builds a `Locator` with ``locator.config``.
+    threads : int
+        Threads of each worker process's pools (`registration.threads.pin_threads`); with
+        one worker the caller's pools are left as they are.
 
     Raises
     ------
     scanner.files.OutputError
         `out` cannot be written, or another run is writing it; the records before are intact.
+    ValueError
+        `workers` is not a whole number from 1 to `max_workers()`, or a database without a file
+        is given to more than one.
     """
+    check_workers(workers)
+    check_threads(threads)
+    parallel = workers > 1 and len(paths) > 1
+    setup = WorkerSetup(database_file(locator), locator.config, threads) if parallel else None
     summary = BatchSummary()
     with JsonLinesWriter(out) as writer:
-        for path in paths:
-            record = locate_one(Path(path), locator, calibration, overlay_dir)
+        if parallel:
+            records = parallel_records([Path(p) for p in paths], setup, workers, calibration, overlay_dir)
+        else:
+            records = (locate_one(Path(path), locator, calibration, overlay_dir) for path in paths)
+        for record in records:
             writer.write(record)
             setattr(summary, record["status"], getattr(summary, record["status"]) + 1)
             summary.warned += bool(record.get("warnings"))
             if progress is not None:
                 progress(record)
     return summary
+
+
+# --------------------------------------------------------------------------- scans in parallel processes
+def check_workers(workers: int) -> int:
+    """`workers` if it is a whole number from 1 to `max_workers()`; a ValueError naming it otherwise."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= max_workers():
+        raise ValueError(f"workers must be a whole number from 1 to {max_workers()} "
+                         f"({MAX_WORKERS_PER_CORE} per core), got {workers!r}")
+    return workers
+
+
+def database_file(locator: Locator) -> str:
+    """The file `locator`'s database was loaded from, for worker processes to load it again."""
+    source = getattr(locator.database, "source", None)
+    if not source or not Path(source).is_file():
+        raise ValueError("scans in parallel processes need a database loaded from a file "
+                         "(TemplateDatabase.load); this one has none: locate with one worker")
+    return str(source)
+
+
+@dataclass(frozen=True)
+class WorkerSetup:
+    """What a worker process builds its `Locator` from: the database's file, the config, its thread count."""
+
+    database_path: str
+    config: LocateConfig
+    threads: int = DEFAULT_THREADS
+
+
+# The worker process's own Locator, built once by `start_worker`.
+_worker_locator: Locator | None = None
+
+
+def start_worker(setup: WorkerSetup) -> None:
+    """Pin the worker process's pools, load the database (memory-mapped) and build its Locator."""
+    from database.store import TemplateDatabase
+
+    global _worker_locator
+    pin_threads(setup.threads)
+    _worker_locator = Locator(TemplateDatabase.load(setup.database_path), setup.config)
+
+
+def locate_in_worker(path: Path, calibration: Calibration | None, overlay_dir: str | Path | None) -> dict:
+    """The record of one scan, in a worker process (`locate_one` with its Locator)."""
+    return locate_one(path, _worker_locator, calibration, overlay_dir)
+
+
+def worker_context():
+    """The `multiprocessing` context worker processes start in: the first of `WORKER_START_METHODS` there is."""
+    method = next(m for m in WORKER_START_METHODS if m in multiprocessing.get_all_start_methods())
+    context = multiprocessing.get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload(WORKER_PRELOAD)  # heeded when the fork server starts, once per process
+    return context
+
+
+def worker_pool(setup: WorkerSetup, workers: int) -> ProcessPoolExecutor:
+    """`workers` processes (started as `worker_context` says), each set up by `start_worker`."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=start_worker,
+                               initargs=(setup,))
+
+
+def parallel_records(paths: list[Path], setup: WorkerSetup, workers: int, calibration: Calibration | None = None,
+                     overlay_dir: str | Path | None = None, job=locate_in_worker) -> Iterator[dict]:
+    """The records of `paths` in input order, located by `workers` processes at once.
+
+    `job(path, calibration, overlay_dir)` makes a scan's record in a worker (`locate_in_worker`;
+    another function only to test the recovery from a worker's death). Every failure
+    of a scan is its record (see the module's description).
+    """
+    pool = worker_pool(setup, workers)
+    pending: deque = deque()
+    upcoming = iter(paths)
+    try:
+        while True:
+            for path in upcoming:
+                pending.append((path, pool.submit(job, path, calibration, overlay_dir)))
+                if len(pending) >= SCANS_AHEAD_PER_WORKER * workers:
+                    break
+            if not pending:
+                return
+            path, future = pending.popleft()
+            try:
+                record = future.result()
+            except BrokenProcessPool:
+                pool.shutdown(wait=True, cancel_futures=True)
+                record = located_alone(path, setup, calibration, overlay_dir, job)
+                pool = worker_pool(setup, workers)
+                pending = deque((p, pool.submit(job, p, calibration, overlay_dir)) for p, _ in pending)
+            except Exception as exc:  # noqa: BLE001 -- a record that could not come back (not picklable...)
+                record = result_record(str(path), None, failure_message(path, exc))
+            yield record
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def located_alone(path: Path, setup: WorkerSetup, calibration: Calibration | None, overlay_dir, job) -> dict:
+    """The record of a scan whose worker process died, located again alone in a fresh one.
+
+    Several scans were in the pool when it broke; only the one that kills a process on
+    its own too gets an error record.
+    """
+    with worker_pool(setup, 1) as alone:
+        try:
+            return alone.submit(job, path, calibration, overlay_dir).result()
+        except BrokenProcessPool:
+            log.debug("%s: worker process died", path, exc_info=True)
+            return result_record(str(path), None, f"{path}: the process locating it died (a crash inside a "
+                                                  "library, or killed for lack of memory)")
 
 
 def read_results(path: str | Path) -> list[dict]:
@@ -223,5 +379,6 @@ def read_results(path: str | Path) -> list[dict]:
     return records
 
 
-__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "failure_message", "locate_batch", "locate_one", "read_results",
-           "result_record", "scan_identity", "scan_inputs", "scan_paths"]
+__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "WorkerSetup", "check_workers", "failure_message", "locate_batch",
+           "locate_one", "max_workers", "parallel_records", "read_results", "result_record", "scan_identity",
+           "scan_inputs", "scan_paths"]

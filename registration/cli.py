@@ -17,7 +17,8 @@ from scanner.files import OutputError, refuse_inputs_as_outputs
 from scanner.scan import ScanError
 from scanner.zoo import zoo_names
 
-from .options import ANGLE_DEG, AXIS, FRACTION, NON_NEGATIVE, POSITIVE, ROI_MM, SEED, STEP_DEG, InputFile
+from .options import (ANGLE_DEG, AXIS, FRACTION, NON_NEGATIVE, POSITIVE, ROI_MM, SEED, STEP_DEG, THREADS, WORKERS,
+                      InputFile)
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILURES = 1
@@ -364,8 +365,12 @@ def _flip_axis(axis):
               help="Pick points JSON in the model frame, with --gripper (default: derived from the mesh).")
 @click.option("--bin", "bin_path", type=click.Path(dir_okay=False),
               help="Bin JSON (DESIGN.md): its walls are never a part, nor in the gripper's way.")
+@click.option("--workers", default=1, show_default=True, type=WORKERS,
+              help="Scans located at once, each in its own process (lines still in input order).")
+@click.option("--threads", default=1, show_default=True, type=THREADS,
+              help="Threads of each scan's pools (BLAS, OpenCV, Open3D); 1 leaves the other cores to other scans.")
 def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camera_angle, camera_side,
-           gripper_path, pick_points_path, bin_path):
+           gripper_path, pick_points_path, bin_path, workers, threads):
     """Find the best part to pick in each scan (files or folders) and write one JSON line per scan.
 
     Exits with status 1 if any scan failed (its line says why), 0 otherwise.
@@ -377,8 +382,10 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
     from database.store import TemplateDatabase
     from registration.batch import locate_batch, scan_inputs, scan_paths
     from registration.locate import LocateConfig, Locator
+    from registration.threads import pin_threads
     from scanner.shadows import Camera
 
+    pin_threads(threads)
     paths = scan_paths(scans)
     if not paths:
         raise UserError(f"no scans found in {' '.join(scans)}")
@@ -399,7 +406,8 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
         def progress(record: dict) -> None:
             bar.set_postfix_str(f"{Path(record['scan']).name}: {record['status']}")
             bar.update(1)
-        summary = locate_batch(paths, locator, out, load_calibration(calibration_path), overlay_dir, progress)
+        summary = locate_batch(paths, locator, out, load_calibration(calibration_path), overlay_dir, progress,
+                               workers=min(workers, len(paths)), threads=threads)
     click.echo(f"wrote {out}: {summary.ok} with a pick, {summary.no_candidate} with nothing to pick, "
                f"{summary.error} failed" + (f", {summary.warned} with warnings" if summary.warned else ""))
     if summary.error:

@@ -16,6 +16,8 @@ import click
 
 from scanner.files import require_regular_file
 
+from .threads import MAX_WORKERS_PER_CORE, max_workers
+
 
 class FiniteFloat(click.FloatRange):
     """A finite float, optionally within a range (the bounds as `click.FloatRange` takes them)."""
@@ -83,6 +85,29 @@ class InputFile(click.Path):
         return path
 
 
+class CoreCount(click.IntRange):
+    """A whole number from 1 to `registration.threads.max_workers()` (a few per core): worker processes, threads.
+
+    Parameters
+    ----------
+    what : str
+        What is counted, for the message (``worker processes``).
+    """
+
+    name = "count"
+
+    def __init__(self, what: str):
+        super().__init__(min=1, max=max_workers())
+        self.what = what
+
+    def convert(self, value, param, ctx):
+        number = click.INT.convert(value, param, ctx)
+        if not self.min <= number <= self.max:
+            self.fail(f"{number} {self.what}: must be from 1 to {self.max} ({MAX_WORKERS_PER_CORE} per core of the "
+                      f"{self.max // MAX_WORKERS_PER_CORE} this process may use)", param, ctx)
+        return number
+
+
 def _roi_order(values) -> str | None:
     x0, y0, x1, y1 = values
     return None if x0 < x1 and y0 < y1 else "needs x0 < x1 and y0 < y1"
@@ -105,6 +130,9 @@ SEED = click.IntRange(min=0)
 ROI_MM = NumberList(4, "x0,y0,x1,y1 in mm", _roi_order)
 # A direction in the model frame.
 AXIS = NumberList(3, "0,0,1", _not_zero)
+# Scans located at once, in their own processes; threads of each scan's pools.
+WORKERS = CoreCount("worker processes")
+THREADS = CoreCount("threads per scan")
 
-__all__ = ["ANGLE_DEG", "AXIS", "FRACTION", "FiniteFloat", "InputFile", "NON_NEGATIVE", "NumberList", "POSITIVE",
-           "ROI_MM", "SEED", "STEP_DEG"]
+__all__ = ["ANGLE_DEG", "AXIS", "CoreCount", "FRACTION", "FiniteFloat", "InputFile", "NON_NEGATIVE", "NumberList",
+           "POSITIVE", "ROI_MM", "SEED", "STEP_DEG", "THREADS", "WORKERS"]

@@ -17,7 +17,9 @@ A scan is sent in one of three forms:
 
 Built on FastAPI (Starlette) served by uvicorn; any HTTP client talks to it (the tests
 use httpx). Scans are located one at a time on one worker thread, since a `Locator`
-is not thread-safe; requests wait their turn. Answers:
+is not thread-safe; requests wait their turn. That thread pins the thread pools
+(`registration.threads.pin_threads`, one thread by default: ``ServeSettings.threads``).
+Answers:
 
 - 200: ``status`` ``ok`` or ``no_candidate``;
 - 400 bad request (corrupt image, wrong or missing calibration, bad JSON), 404 unknown
@@ -57,6 +59,7 @@ from scanner.scan import ScanError
 
 from .batch import result_record
 from .locate import Locator
+from .threads import DEFAULT_THREADS, pin_threads
 
 log = logging.getLogger("binpick.serve")
 
@@ -78,6 +81,8 @@ class ServeSettings:
         The database file and the SHA-256 of its bytes, for /version.
     line_host, line_port : str, int or None
         Where the line relay listens (`serve_lines`); None: no relay (0: a free port).
+    threads : int
+        Threads of the pools a scan is located with (`registration.threads.pin_threads`).
     """
 
     timeout_s: float = 10.0
@@ -86,6 +91,7 @@ class ServeSettings:
     database_sha256: str = ""
     line_host: str = "127.0.0.1"
     line_port: int | None = None
+    threads: int = DEFAULT_THREADS
 
 
 class RequestError(Exception):
@@ -263,7 +269,8 @@ def create_app(locator: Locator, settings: ServeSettings | None = None):
     from fastapi.responses import JSONResponse
 
     settings = settings or ServeSettings()
-    worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="binpick-locate")
+    worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="binpick-locate",
+                                initializer=pin_threads, initargs=(settings.threads,))
     counts = {"answered": 0, "errors": 0, "timeouts": 0}
 
     async def answer(parse) -> tuple[int, dict]:
