@@ -71,8 +71,9 @@ DIGEST_CHUNK = 1 << 20
 SCANS_AHEAD_PER_WORKER = 2
 # How worker processes are started, the first that is available (see the module's description).
 WORKER_START_METHODS = ("forkserver", "spawn")
-# What the fork server imports before it forks the first worker: all a worker needs.
-WORKER_PRELOAD = ["registration.batch"]
+# What the fork server imports before it forks the first worker: all a worker needs (importing starts no
+# thread pool; the first parallel call does).
+WORKER_PRELOAD = ["registration.batch", "cv2", "open3d", "scipy.linalg"]
 
 
 @dataclass
@@ -210,7 +211,8 @@ def locate_one(path: Path, locator: Locator, calibration: Calibration | None = N
     return record
 
 
-def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibration: Calibration | None = None,
+def locate_batch(paths: list[Path], locator: "Locator | WorkerSetup", out: str | Path,
+                 calibration: Calibration | None = None,
                  overlay_dir: str | Path | None = None, progress=None, workers: int = 1,
                  threads: int = DEFAULT_THREADS) -> BatchSummary:
     """Locate parts in every scan of `paths`, writing one JSON line per scan to `out` as it finishes.
@@ -218,7 +220,9 @@ def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibrati
     Parameters
     ----------
     paths : list of Path
-    locator : Locator
+    locator : Locator or WorkerSetup
+        What locates; a `WorkerSetup` (the database's file and the config) spares building a
+        Locator here that only the worker processes use (with one worker, it is built here).
     out : str or Path
         The ``.jsonl`` file (created or emptied; see the module's description).
     calibration : Calibration, optional
@@ -230,7 +234,8 @@ def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibrati
     workers : int
         Scans located at once, each in its own process (1: here, by `locator` itself).
         More than one needs a `locator` whose database was loaded from a file: each
-        worker loads it from there and builds a `Locator` with ``locator.config``.
+        worker loads it from there and builds a `Locator` with ``locator.config``
+        (a script doing so keeps its work under ``if __name__ == "__main__":``).
     threads : int
         Threads of each worker process's pools (`registration.threads.pin_threads`); with
         one worker the caller's pools are left as they are.
@@ -242,11 +247,20 @@ def locate_batch(paths: list[Path], locator: Locator, out: str | Path, calibrati
     ValueError
         `workers` is not a whole number from 1 to `max_workers()`, or a database without a file
         is given to more than one.
+    database.store.DatabaseError
+        The workers' search indexes would not fit in memory together.
+    WorkerStartError
+        A worker process could not build its Locator; the records before are intact.
     """
     check_workers(workers)
     check_threads(threads)
     parallel = workers > 1 and len(paths) > 1
-    setup = WorkerSetup(database_file(locator), locator.config, threads) if parallel else None
+    if parallel:
+        setup = locator if isinstance(locator, WorkerSetup) else WorkerSetup(database_file(locator), locator.config,
+                                                                             threads)
+        check_workers_memory(setup, workers)
+    elif isinstance(locator, WorkerSetup):
+        locator = locator.build()
     summary = BatchSummary()
     with JsonLinesWriter(out) as writer:
         if parallel:
@@ -288,23 +302,61 @@ class WorkerSetup:
     config: LocateConfig
     threads: int = DEFAULT_THREADS
 
+    def build(self) -> Locator:
+        """The Locator: the database loaded from its file (memory-mapped), with the config."""
+        from database.store import TemplateDatabase
 
-# The worker process's own Locator, built once by `start_worker`.
+        return Locator(TemplateDatabase.load(self.database_path), self.config)
+
+
+class WorkerStartError(ValueError):
+    """A worker process could not build its Locator (the database's file changed, memory ran out): ends the batch."""
+
+
+# The worker process's own Locator, built once by `start_worker`, or why it could not be.
 _worker_locator: Locator | None = None
+_worker_failure: str | None = None
 
 
 def start_worker(setup: WorkerSetup) -> None:
-    """Pin the worker process's pools, load the database (memory-mapped) and build its Locator."""
-    from database.store import TemplateDatabase
+    """Pin the worker process's pools, load the database (memory-mapped) and build its Locator.
 
-    global _worker_locator
-    pin_threads(setup.threads)
-    _worker_locator = Locator(TemplateDatabase.load(setup.database_path), setup.config)
+    A failure is kept, and said by the worker's first scan (`locate_in_worker`): an
+    exception here would only break the pool without its cause.
+    """
+    global _worker_locator, _worker_failure
+    try:
+        pin_threads(setup.threads)
+        _worker_locator = setup.build()
+    except Exception as exc:  # noqa: BLE001 -- handed back whole to the batch, which ends with it
+        _worker_failure = f"a worker process could not start: {' '.join(str(exc).split()) or type(exc).__name__}"
 
 
 def locate_in_worker(path: Path, calibration: Calibration | None, overlay_dir: str | Path | None) -> dict:
     """The record of one scan, in a worker process (`locate_one` with its Locator)."""
+    if _worker_failure is not None:
+        raise WorkerStartError(_worker_failure)
     return locate_one(path, _worker_locator, calibration, overlay_dir)
+
+
+def check_workers_memory(setup: WorkerSetup, workers: int) -> None:
+    """Refuse more workers than the machine has memory for: each holds its own search index.
+
+    The share of memory one Locator may use (`registration.rough.check_search_memory`)
+    is split between the workers.
+    """
+    from database.store import DatabaseError, TemplateDatabase, machine_memory_bytes
+
+    from .rough import SEARCH_MEMORY_SHARE, check_search_memory
+
+    rough = setup.config.rough
+    limit = rough.memory_limit_bytes if rough.memory_limit_bytes is not None \
+        else SEARCH_MEMORY_SHARE * machine_memory_bytes()
+    try:
+        check_search_memory(TemplateDatabase.load(setup.database_path), rough.coarse_factor, int(limit / workers))
+    except DatabaseError as exc:
+        raise DatabaseError(f"{workers} worker processes, each with its own search index: {exc}; "
+                            "use fewer workers") from None
 
 
 def worker_context():
@@ -349,6 +401,8 @@ def parallel_records(paths: list[Path], setup: WorkerSetup, workers: int, calibr
                 record = located_alone(path, setup, calibration, overlay_dir, job)
                 pool = worker_pool(setup, workers)
                 pending = deque((p, pool.submit(job, p, calibration, overlay_dir)) for p, _ in pending)
+            except WorkerStartError:
+                raise
             except Exception as exc:  # noqa: BLE001 -- a record that could not come back (not picklable...)
                 record = result_record(str(path), None, failure_message(path, exc))
             yield record
@@ -379,6 +433,6 @@ def read_results(path: str | Path) -> list[dict]:
     return records
 
 
-__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "WorkerSetup", "check_workers", "failure_message", "locate_batch",
-           "locate_one", "max_workers", "parallel_records", "read_results", "result_record", "scan_identity",
-           "scan_inputs", "scan_paths"]
+__all__ = ["BatchSummary", "IMAGE_SUFFIXES", "WorkerSetup", "WorkerStartError", "check_workers", "failure_message",
+           "locate_batch", "locate_one", "max_workers", "parallel_records", "read_results", "result_record",
+           "scan_identity", "scan_inputs", "scan_paths"]

@@ -380,7 +380,7 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
     from tqdm import tqdm
 
     from database.store import TemplateDatabase
-    from registration.batch import locate_batch, scan_inputs, scan_paths
+    from registration.batch import WorkerSetup, locate_batch, scan_inputs, scan_paths
     from registration.locate import LocateConfig, Locator
     from registration.threads import pin_threads
     from scanner.shadows import Camera
@@ -401,13 +401,15 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
         if camera_angle is None or camera_side is None:
             raise UserError("--camera-angle and --camera-side go together")
         config = replace(config, camera=Camera(camera_angle, 1 if camera_side == "+y" else -1))
-    locator = Locator(database, config)
+    workers = min(workers, len(paths))
+    # with workers, each builds its own Locator from the database's file
+    locator = Locator(database, config) if workers == 1 else WorkerSetup(db_path, config, threads)
     with tqdm(total=len(paths), desc="locate", unit="scan") as bar:
         def progress(record: dict) -> None:
             bar.set_postfix_str(f"{Path(record['scan']).name}: {record['status']}")
             bar.update(1)
         summary = locate_batch(paths, locator, out, load_calibration(calibration_path), overlay_dir, progress,
-                               workers=min(workers, len(paths)), threads=threads)
+                               workers=workers, threads=threads)
     click.echo(f"wrote {out}: {summary.ok} with a pick, {summary.no_candidate} with nothing to pick, "
                f"{summary.error} failed" + (f", {summary.warned} with warnings" if summary.warned else ""))
     if summary.error:

@@ -140,3 +140,34 @@ def test_more_than_one_worker_needs_a_database_file(work, tmp_path):
     assert not (tmp_path / "r.jsonl").exists()  # refused before the results file is opened
     with pytest.raises(ValueError, match="workers must be a whole number from 1 to"):
         locate_batch([], locator, tmp_path / "r.jsonl", workers=0)
+
+
+def test_a_worker_that_cannot_start_ends_the_batch_with_the_cause(work, tmp_path):
+    from database.store import TemplateDatabase
+    from registration.batch import WorkerStartError
+    from registration.locate import LocateConfig
+
+    config = LocateConfig.for_database(TemplateDatabase.load(work / "db.npz"))
+    gone = tmp_path / "gone.npz"  # as a database file removed after the batch began
+    scans = sorted((work / "scans").glob("pile*.png"))[:2]
+    with pytest.raises(WorkerStartError, match=f"a worker process could not start: {gone}: database file not found"):
+        list(parallel_records(scans, WorkerSetup(str(gone), config), 2))
+
+
+def test_workers_whose_search_indexes_do_not_fit_together_are_refused(work, tmp_path):
+    from dataclasses import replace
+
+    from database.store import DatabaseError, TemplateDatabase
+    from registration.batch import locate_batch
+    from registration.locate import LocateConfig, Locator
+    from registration.rough import search_block_bytes
+
+    database = TemplateDatabase.load(work / "db.npz")
+    config = LocateConfig.for_database(database)
+    need = database.search_bytes(config.rough.coarse_factor) + search_block_bytes()
+    config = replace(config, rough=replace(config.rough, memory_limit_bytes=int(1.5 * need)))  # room for one
+    locator = Locator(database, config)
+    scans = sorted((work / "scans").glob("pile*.png"))[:2]
+    with pytest.raises(DatabaseError, match="2 worker processes, each with its own search index: .* use fewer"):
+        locate_batch(scans, locator, tmp_path / "r.jsonl", workers=2)
+    assert not (tmp_path / "r.jsonl").exists()
