@@ -82,6 +82,25 @@ def _native_pools():
     return _controller
 
 
+def _set_native(count) -> None:
+    """Set each BLAS or OpenMP pool to ``count(file name)`` threads (None: leave it), from any Python thread.
+
+    threadpoolctl lets only one Python thread set OpenBLAS's process-wide pool, the
+    first that did (other threads' calls do nothing, silently); the setting here is
+    done, so the control is given up at once for the next thread that pins (the pick
+    server's worker, after the main thread).
+    """
+    import threadpoolctl
+
+    for pool in _native_pools().lib_controllers:
+        threads = count(os.path.basename(pool.filepath))
+        if threads is not None:
+            pool.set_num_threads(threads)
+    release = getattr(getattr(threadpoolctl, "OpenBLASController", None), "clear_controlling_thread", None)
+    if release is not None:  # threadpoolctl 3.8 on
+        release()
+
+
 def thread_limits() -> ThreadLimits:
     """The pools' thread counts now."""
     import cv2
@@ -129,7 +148,7 @@ def pin_threads(threads: int = DEFAULT_THREADS) -> ThreadLimits:
     import open3d as o3d
 
     before = thread_limits()
-    _native_pools().limit(limits=threads)
+    _set_native(lambda name: threads)
     cv2.setNumThreads(threads)
     o3d.utility.set_max_threads(threads)
     return before
@@ -141,10 +160,7 @@ def restore_threads(limits: ThreadLimits) -> None:
     import open3d as o3d
 
     counts = dict(limits.native)
-    for pool in _native_pools().lib_controllers:
-        name = os.path.basename(pool.filepath)
-        if name in counts:
-            pool.set_num_threads(counts[name])
+    _set_native(counts.get)
     cv2.setNumThreads(limits.opencv)
     o3d.utility.set_max_threads(limits.open3d)
 

@@ -171,3 +171,27 @@ def test_workers_whose_search_indexes_do_not_fit_together_are_refused(work, tmp_
     with pytest.raises(DatabaseError, match="2 worker processes, each with its own search index: .* use fewer"):
         locate_batch(scans, locator, tmp_path / "r.jsonl", workers=2)
     assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_the_pick_servers_worker_locates_with_pinned_pools(work):
+    import asyncio
+
+    import httpx
+
+    from database.store import TemplateDatabase
+    from registration.locate import Locator
+    from registration.serve import ServeSettings, create_app
+
+    app = create_app(Locator(TemplateDatabase.load(work / "db.npz")), ServeSettings(threads=1))
+
+    async def ask() -> httpx.Response:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://binpick") as client:
+            return await client.post("/locate", json={"scan": str(work / "scans" / "pile0000.png")})
+    before = pin_threads(2)
+    try:
+        answer = asyncio.run(ask())
+        pinned = thread_limits()
+    finally:
+        restore_threads(before)
+    assert answer.status_code == 200 and answer.json()["status"] == "ok"
+    assert all(n == 1 for _, n in pinned.native) and pinned.opencv == 1 and pinned.open3d == 1
