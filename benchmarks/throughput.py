@@ -25,6 +25,7 @@ Two figures that answer different questions, reported apart (issue 11, item 4):
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -60,7 +61,9 @@ def batch_throughput(paths: list[Path], database_path: str | Path, workers: int,
         ``workers``, ``scans``; ``wall_s`` of the batch (worker start-up included),
         ``scans_per_s`` and ``ms_per_scan`` over it; ``first_record_s`` (until the first
         line is written: start-up and one scan); ``running_scans_per_s`` and
-        ``running_ms_per_scan`` from the first line to the last; ``status`` counts.
+        ``running_ms_per_scan`` from the first line to the last; ``status`` counts;
+        ``load`` the machine's one-minute load average before and after (other work on it
+        slows every figure).
     """
     locator = Locator(TemplateDatabase.load(database_path))
     written: list[float] = []
@@ -70,6 +73,7 @@ def batch_throughput(paths: list[Path], database_path: str | Path, workers: int,
         written.append(time.perf_counter())
         statuses[record["status"]] = statuses.get(record["status"], 0) + 1
 
+    load_before = os.getloadavg()[0]
     before = pin_threads(threads)  # this process's pools, as `binpick locate --threads` pins them
     try:
         with tempfile.TemporaryDirectory(prefix="binpick-throughput-") as folder:
@@ -83,7 +87,8 @@ def batch_throughput(paths: list[Path], database_path: str | Path, workers: int,
     running = (written[-1] - written[0]) / (count - 1) if count > 1 else float("nan")
     return {"workers": workers, "scans": count, "wall_s": wall, "scans_per_s": count / wall,
             "ms_per_scan": wall / count * 1e3, "first_record_s": written[0] - started,
-            "running_scans_per_s": 1.0 / running, "running_ms_per_scan": running * 1e3, "status": statuses}
+            "running_scans_per_s": 1.0 / running, "running_ms_per_scan": running * 1e3, "status": statuses,
+            "load": (load_before, os.getloadavg()[0])}
 
 
 def scan_times(locator: Locator, scan, repeats: int) -> dict:
@@ -134,8 +139,10 @@ def main(argv=None) -> int:
                                   DatabaseConfig(step_deg=5.0, symmetry=bolt.symmetry), bolt.name)
     locator = Locator(database)
 
+    load_before = os.getloadavg()[0]
     pinned, shipped, pinned_pools, shipped_pools = pinning_comparison(
         locator, [s.scan for s in scenes[:args.pinning_scans]], args.repeats)
+    load = f"Load average of the machine (2 cores, shared): {load_before:.1f} before, {os.getloadavg()[0]:.1f} after."
     per_scan = "\n".join([
         "| pools | wall ms | CPU ms (all threads) | CPU ms (calling thread) | CPU / wall |", "|---|---|---|---|---|",
         *(f"| {name} ({pools}) | {t['wall']:.1f} | {t['cpu']:.1f} | {t['thread_cpu']:.1f} | "
@@ -151,10 +158,11 @@ def main(argv=None) -> int:
         print(run)
     batch = "\n".join([
         "| workers | run | scans | wall s | scans/s | ms per scan | first line s | scans/s running | "
-        "ms per scan running |", "|---|---|---|---|---|---|---|---|---|",
+        "ms per scan running | load before, after |", "|---|---|---|---|---|---|---|---|---|---|",
         *(f"| {r['workers']} | {i % args.batch_repeats + 1} | {r['scans']} | {r['wall_s']:.2f} | "
           f"{r['scans_per_s']:.1f} | {r['ms_per_scan']:.0f} | {r['first_record_s']:.2f} | "
-          f"{r['running_scans_per_s']:.1f} | {r['running_ms_per_scan']:.0f} |" for i, r in enumerate(runs)),
+          f"{r['running_scans_per_s']:.1f} | {r['running_ms_per_scan']:.0f} | {r['load'][0]:.1f}, {r['load'][1]:.1f} |"
+          for i, r in enumerate(runs)),
     ])
     print(batch)
     write_report(args.out, "Batch throughput and pinned thread pools", [
@@ -162,7 +170,7 @@ def main(argv=None) -> int:
         f"{args.pinning_scans} scans of the `{SCENE_SET}` scene set (seed {SEED}), database of {len(database)} "
         f"templates (5 deg grid); each scan located {args.repeats} times with the pools pinned to one thread and "
         f"{args.repeats} times as shipped, interleaved; the least of each taken, then the median over scans.",
-        machine_line(), per_scan,
+        machine_line(), load, per_scan,
         "## Batch throughput: `locate_batch` (`binpick locate`) over a folder of scans",
         f"{args.scans} scans of the same set, each worker process pinned to one thread; {args.batch_repeats} runs "
         "of each; the first run with workers starts the fork server too. 'running': from the first line "

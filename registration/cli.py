@@ -385,7 +385,6 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
     from registration.threads import pin_threads
     from scanner.shadows import Camera
 
-    pin_threads(threads)
     paths = scan_paths(scans)
     if not paths:
         raise UserError(f"no scans found in {' '.join(scans)}")
@@ -401,6 +400,7 @@ def locate(scans, db_path, calibration_path, out, overlay_dir, picks, roi, camer
         if camera_angle is None or camera_side is None:
             raise UserError("--camera-angle and --camera-side go together")
         config = replace(config, camera=Camera(camera_angle, 1 if camera_side == "+y" else -1))
+    pin_threads(threads)
     workers = min(workers, len(paths))
     # with workers, each builds its own Locator from the database's file
     locator = Locator(database, config) if workers == 1 else WorkerSetup(db_path, config, threads)
