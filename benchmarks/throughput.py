@@ -119,7 +119,9 @@ def pinning_comparison(locator: Locator, scans: list, repeats: int) -> tuple[dic
     restore_threads(shipped)
 
     def medians(runs: list[dict]) -> dict:
-        return {key: statistics.median(run[key] for run in runs) for key in runs[0]}
+        summary = {key: statistics.median(run[key] for run in runs) for key in runs[0]}
+        summary["mean_wall"] = statistics.mean(run["wall"] for run in runs)  # what a batch's throughput follows
+        return summary
     return medians(pinned), medians(unpinned), one.describe(), shipped.describe()
 
 
@@ -144,9 +146,10 @@ def main(argv=None) -> int:
         locator, [s.scan for s in scenes[:args.pinning_scans]], args.repeats)
     load = f"Load average of the machine (2 cores, shared): {load_before:.1f} before, {os.getloadavg()[0]:.1f} after."
     per_scan = "\n".join([
-        "| pools | wall ms | CPU ms (all threads) | CPU ms (calling thread) | CPU / wall |", "|---|---|---|---|---|",
+        "| pools | wall ms | CPU ms (all threads) | CPU ms (calling thread) | CPU / wall | mean wall ms |",
+        "|---|---|---|---|---|---|",
         *(f"| {name} ({pools}) | {t['wall']:.1f} | {t['cpu']:.1f} | {t['thread_cpu']:.1f} | "
-          f"{t['cpu'] / t['wall']:.2f} |"
+          f"{t['cpu'] / t['wall']:.2f} | {t['mean_wall']:.1f} |"
           for name, pools, t in (("pinned to 1", pinned_pools, pinned), ("as shipped", shipped_pools, shipped))),
     ])
     print(per_scan)
@@ -169,7 +172,8 @@ def main(argv=None) -> int:
         "## Per scan: one process, one scan at a time",
         f"{args.pinning_scans} scans of the `{SCENE_SET}` scene set (seed {SEED}), database of {len(database)} "
         f"templates (5 deg grid); each scan located {args.repeats} times with the pools pinned to one thread and "
-        f"{args.repeats} times as shipped, interleaved; the least of each taken, then the median over scans.",
+        f"{args.repeats} times as shipped, interleaved; the least of each taken, then the median over scans "
+        "(the mean in the last column: a few slow scans make it larger, and a batch's time per scan follows it).",
         machine_line(), load, per_scan,
         "## Batch throughput: `locate_batch` (`binpick locate`) over a folder of scans",
         f"{args.scans} scans of the same set, each worker process pinned to one thread; {args.batch_repeats} runs "
