@@ -48,6 +48,20 @@ from scanner.parts import bundled_bolt  # noqa: E402
 SCENE_SET, SEED, CACHED_COUNT = "thesis", 5000, 25
 
 
+def workers_cpu_s() -> float:
+    """CPU seconds the worker processes of this process have used so far (Linux's /proc; NaN elsewhere)."""
+    import multiprocessing
+
+    total = 0.0
+    for child in multiprocessing.active_children():
+        try:
+            fields = Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            return float("nan")
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    return total
+
+
 def batch_throughput(paths: list[Path], database_path: str | Path, workers: int, threads: int = 1) -> dict:
     """Time `locate_batch` over `paths` with `workers` processes, as ``binpick locate --workers`` runs it.
 
@@ -63,24 +77,30 @@ def batch_throughput(paths: list[Path], database_path: str | Path, workers: int,
         line is written: start-up and one scan); ``running_scans_per_s`` and
         ``running_ms_per_scan`` from the first line to the last; ``status`` counts;
         ``load`` the machine's one-minute load average before and after (other work on it
-        slows every figure).
+        slows every figure); ``cpu_ms_per_scan``, CPU time of this process and its workers
+        (their start-up included) per scan, which other work does not change.
     """
     locator = Locator(TemplateDatabase.load(database_path))
     written: list[float] = []
     statuses: dict[str, int] = {}
 
+    workers_cpu = [0.0]
+
     def progress(record: dict) -> None:
         written.append(time.perf_counter())
         statuses[record["status"]] = statuses.get(record["status"], 0) + 1
+        if len(written) == len(paths) and workers > 1:  # the workers are still there: read what they used
+            workers_cpu[0] = workers_cpu_s()
 
     load_before = os.getloadavg()[0]
     before = pin_threads(threads)  # this process's pools, as `binpick locate --threads` pins them
     try:
         with tempfile.TemporaryDirectory(prefix="binpick-throughput-") as folder:
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.process_time()
             locate_batch(list(paths), locator, Path(folder) / "results.jsonl", progress=progress,
                          workers=workers, threads=threads)
             wall = time.perf_counter() - started
+            cpu = time.process_time() - cpu_started + workers_cpu[0]
     finally:
         restore_threads(before)
     count = len(written)
@@ -88,7 +108,7 @@ def batch_throughput(paths: list[Path], database_path: str | Path, workers: int,
     return {"workers": workers, "scans": count, "wall_s": wall, "scans_per_s": count / wall,
             "ms_per_scan": wall / count * 1e3, "first_record_s": written[0] - started,
             "running_scans_per_s": 1.0 / running, "running_ms_per_scan": running * 1e3, "status": statuses,
-            "load": (load_before, os.getloadavg()[0])}
+            "load": (load_before, os.getloadavg()[0]), "cpu_ms_per_scan": cpu / count * 1e3}
 
 
 def scan_times(locator: Locator, scan, repeats: int) -> dict:
@@ -161,10 +181,11 @@ def main(argv=None) -> int:
         print(run)
     batch = "\n".join([
         "| workers | run | scans | wall s | scans/s | ms per scan | first line s | scans/s running | "
-        "ms per scan running | load before, after |", "|---|---|---|---|---|---|---|---|---|---|",
+        "ms per scan running | CPU ms per scan | load before, after |", "|---|---|---|---|---|---|---|---|---|---|---|",
         *(f"| {r['workers']} | {i % args.batch_repeats + 1} | {r['scans']} | {r['wall_s']:.2f} | "
           f"{r['scans_per_s']:.1f} | {r['ms_per_scan']:.0f} | {r['first_record_s']:.2f} | "
-          f"{r['running_scans_per_s']:.1f} | {r['running_ms_per_scan']:.0f} | {r['load'][0]:.1f}, {r['load'][1]:.1f} |"
+          f"{r['running_scans_per_s']:.1f} | {r['running_ms_per_scan']:.0f} | {r['cpu_ms_per_scan']:.0f} | "
+          f"{r['load'][0]:.1f}, {r['load'][1]:.1f} |"
           for i, r in enumerate(runs)),
     ])
     print(batch)
@@ -178,7 +199,9 @@ def main(argv=None) -> int:
         "## Batch throughput: `locate_batch` (`binpick locate`) over a folder of scans",
         f"{args.scans} scans of the same set, each worker process pinned to one thread; {args.batch_repeats} runs "
         "of each; the first run with workers starts the fork server too. 'running': from the first line "
-        "written to the last, once the workers are up.", batch], " ".join(sys.argv))
+        "written to the last, once the workers are up. CPU: of this process and the workers, their start-up "
+        "included. Two workers can only be faster where the machine has a second core free: the load average "
+        "(runnable processes, ours included) says how busy it was.", batch], " ".join(sys.argv))
     return 0
 
 

@@ -66,9 +66,9 @@ NOT_SCANS = (".view.png", ".overlay.png", ".montage.png")
 NAMED_ERRORS = (ScanError, CalibrationError, DatabaseError)
 # Read a scan file this many bytes at a time for its digest.
 DIGEST_CHUNK = 1 << 20
-# Scans handed to each worker process ahead of the one it locates: it never waits for the next,
-# and the records held back for input order stay few.
-SCANS_AHEAD_PER_WORKER = 2
+# Scans handed out per worker process ahead of the first not yet written: the others go on while one
+# takes long (a slow scan takes ten times the median), and the records held back for input order stay few.
+SCANS_AHEAD_PER_WORKER = 8
 # How worker processes are started, the first that is available (see the module's description).
 WORKER_START_METHODS = ("forkserver", "spawn")
 # What the fork server imports before it forks the first worker: all a worker needs (importing starts no
