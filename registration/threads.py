@@ -5,7 +5,9 @@ on its own: the OpenBLAS copies that numpy, scipy and OpenCV each bring (three o
 pip install), OpenMP where a library links it, OpenCV's own ``parallel_for_`` pool,
 and Open3D's (oneAPI TBB). On a scan of 2 592 templates they gain nothing (the work
 is many small arrays) and, left at one thread per core, spin on every core: as shipped
-a scan used about twice its wall time in CPU. One thread per scan leaves the other
+a scan used about twice its wall time in CPU (109 ms for 55 ms, against 59 ms for 59 ms
+pinned, `benchmarks/throughput.py`), and on a busy machine the spinning threads made
+it slower than one thread (81 ms against 61). One thread per scan leaves the other
 cores to other scans (``binpick locate --workers N``) or to other work.
 
 `threadpoolctl` sets the BLAS and OpenMP pools of every library loaded (it finds them
