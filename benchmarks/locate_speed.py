@@ -307,11 +307,24 @@ def scaling_table(rows: list[dict]) -> str:
 
 
 def throughput_section(count: int) -> str:
+    """Batch throughput of `locate_batch` (``binpick locate``) over the bolt's scans with 1 and 2 worker processes."""
     try:
-        from benchmarks.throughput import throughput_report
+        from benchmarks.throughput import batch_throughput
     except ImportError:
         return "Batch throughput: benchmarks/throughput.py is not in this checkout."
-    return throughput_report(count)
+    from benchmarks.scenes import scene_set
+
+    database, _ = part_scans("bolt", count)
+    paths = [scene.path for scene in scene_set("thesis", count, 5000)]
+    runs = [batch_throughput(paths, database.source, workers) for workers in (1, 2)]
+    lines = [f"{count} bolt scans (the `thesis` set) through `locate_batch`, each worker process pinned to one thread "
+             "(benchmarks/throughput.py has the full comparison); 'running': from the first line written to the last.",
+             "| workers | scans/s | ms per scan | first line s | scans/s running | load before, after |",
+             "|---|---|---|---|---|---|"]
+    for r in runs:
+        lines.append(f"| {r['workers']} | {r['scans_per_s']:.1f} | {r['ms_per_scan']:.0f} | {r['first_record_s']:.2f} | "
+                     f"{r['running_scans_per_s']:.1f} | {r['load'][0]:.1f}, {r['load'][1]:.1f} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
