@@ -318,32 +318,26 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
     x, y = c * calibration.x_pitch_mm, r * calibration.y_pitch_mm   # window mm
     centre = np.array([x.mean(), y.mean()])
-
-    def cost(grid: np.ndarray, angle_deg: float = 0.0) -> np.ndarray:
-        cos, sin = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
-        tx = centre[0] + cos * (x - centre[0]) - sin * (y - centre[1])
-        ty = centre[1] + sin * (x - centre[0]) + cos * (y - centre[1])
-        shifts = grid @ basis.T                          # (S, 2): x, y in mm
-        at = [(ty[None] + shifts[:, 1:2]) / calibration.y_pitch_mm, (tx[None] + shifts[:, 0:1]) / calibration.x_pitch_mm]
-        values = ndimage.map_coordinates(distance, [a.ravel() for a in at], order=1, mode="nearest")
-        return np.minimum(values, OUTLINE_CAP_PX * pitch).reshape(len(grid), -1).mean(axis=1)
-
-    def best_shift(angle_deg: float) -> tuple[np.ndarray, float]:
-        best = np.zeros(basis.shape[1])
-        for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
-            axes = [np.arange(-reach, reach + 1e-9, step)] * basis.shape[1]
-            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, basis.shape[1]) + best
-            best = grid[int(np.argmin(cost(grid, angle_deg)))]
-        return best, float(cost(best[None], angle_deg)[0])
-
-    angles = [0.0]
+    angles = np.zeros(1)
     if turn_deg > 0 and basis.shape[1] == 2:  # a grid through 0: no turn is the first candidate
         steps = int(turn_deg // OUTLINE_TURN_STEP_DEG)
-        angles = list(np.arange(-steps, steps + 1) * OUTLINE_TURN_STEP_DEG)
-    found = [(best_shift(angle), angle) for angle in angles]
-    (best, value), angle = min(found, key=lambda item: (item[0][1], abs(item[1])))
-    if value > OUTLINE_GAIN * cost(np.zeros((1, basis.shape[1])))[0]:
+        angles = np.arange(-steps, steps + 1) * OUTLINE_TURN_STEP_DEG
+    turned = turn_about(np.stack([x, y], axis=1), centre, angles)           # (A, N, 2) mm
+    pixel = np.array([calibration.x_pitch_mm, calibration.y_pitch_mm])
+    scorer = OutlineCost(distance.astype(np.float32), turned / pixel, basis / pixel[:, None], OUTLINE_CAP_PX * pitch)
+    # coarse to fine, every turn at once: a grid of shifts about each turn's best so far
+    best = np.zeros((len(angles), basis.shape[1]))
+    for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
+        grid = shift_grid(reach, step, basis.shape[1])                      # (S, m)
+        costs = scorer(best[:, None, :] + grid[None])                       # (A, S)
+        chosen = np.argmin(costs, axis=1)
+        best, values = best + grid[chosen], costs[np.arange(len(angles)), chosen]
+    # the least cost, and of equal costs the smallest turn
+    k = int(np.lexsort((np.abs(angles), values))[0])
+    before = float(scorer(np.zeros((1, 1, basis.shape[1])), turns=[int(np.argmin(np.abs(angles)))])[0, 0])
+    if values[k] > OUTLINE_GAIN * before:
         return pose  # not clearly better than where it was: noise, not an outline
+    best, angle = best[k], float(angles[k])
     moved = pose.copy()
     if angle:
         turn = Rotation.from_euler("z", angle, degrees=True).as_matrix()
@@ -353,3 +347,65 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
         moved[:3, 3] = pivot + turn @ (pose[:3, 3] - pivot)
     moved[:2, 3] += basis @ best
     return moved
+
+
+def turn_about(points: np.ndarray, centre: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
+    """(A, N, 2): the 2-D `points` (N, 2) turned about `centre` by each of `angles_deg` (counter-clockwise)."""
+    radians = np.radians(angles_deg)
+    cos, sin = np.cos(radians)[:, None, None], np.sin(radians)[:, None, None]
+    offset = points - centre
+    return centre + np.concatenate([cos * offset[None, :, :1] - sin * offset[None, :, 1:],
+                                    sin * offset[None, :, :1] + cos * offset[None, :, 1:]], axis=2)
+
+
+def shift_grid(reach: float, step: float, dimensions: int) -> np.ndarray:
+    """(S, dimensions): the grid of steps `step` from -`reach` to `reach` along each dimension."""
+    axis = np.arange(-reach, reach + 1e-9, step)
+    return np.stack(np.meshgrid(*[axis] * dimensions, indexing="ij"), axis=-1).reshape(-1, dimensions)
+
+
+class OutlineCost:
+    """Mean distance from an outline, turned and shifted, to the nearest edge, for many turns and shifts at once.
+
+    Parameters
+    ----------
+    distance : (H, W) float32 ndarray
+        Distance transform of the edges (mm), sampled bilinearly, the border value beyond it.
+    turned : (A, N, 2) ndarray
+        The outline's pixels under each of A turns, as (column, row) in pixels.
+    basis : (2, m) ndarray
+        The directions a shift runs along, in pixels per unit of shift (column, row).
+    cap : float
+        Distances count up to this (mm).
+    """
+
+    def __init__(self, distance: np.ndarray, turned: np.ndarray, basis: np.ndarray, cap: float):
+        self.distance, self.turned, self.basis, self.cap = distance, turned.astype(np.float32), basis, cap
+
+    def __call__(self, shifts: np.ndarray, turns=slice(None)) -> np.ndarray:
+        """(A, S) costs of the shifts (A, S, m), one set of S per turn (`turns`: which of the A turns)."""
+        offsets = (shifts @ self.basis.T).astype(np.float32)                         # (A, S, 2) pixels
+        turned = self.turned[turns]
+        cols = turned[:, None, :, 0] + offsets[:, :, None, 0]                          # (A, S, N)
+        rows = turned[:, None, :, 1] + offsets[:, :, None, 1]
+        return np.minimum(sample_bilinear(self.distance, cols, rows), self.cap).mean(axis=-1)
+
+
+# cv2.remap takes maps of fewer than 32767 rows and columns.
+REMAP_LIMIT = 32000
+
+
+def sample_bilinear(image: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """`image` (float32) interpolated bilinearly at (`cols`, `rows`) of any shape, the nearest border value outside.
+
+    `cv2.remap` over all positions at once: what scipy's ``map_coordinates(order=1, mode="nearest")`` gives,
+    five times faster.
+    """
+    import cv2
+
+    width = cols.shape[-1] if cols.ndim and 0 < cols.shape[-1] < REMAP_LIMIT else 1
+    map_x = np.ascontiguousarray(cols, np.float32).reshape(-1, width)
+    map_y = np.ascontiguousarray(rows, np.float32).reshape(-1, width)
+    values = [cv2.remap(image, map_x[k:k + REMAP_LIMIT], map_y[k:k + REMAP_LIMIT], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE) for k in range(0, len(map_x), REMAP_LIMIT)]
+    return (values[0] if len(values) == 1 else np.concatenate(values)).reshape(cols.shape)

@@ -246,3 +246,39 @@ def test_align_outline_lays_a_flat_top_framed_by_missing_data_on_its_outline(bol
     assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5 * calibration.x_pitch_mm     # within half a pixel
     np.testing.assert_array_equal(aligned[:3, :3], start[:3, :3])
     assert aligned[2, 3] == start[2, 3]
+
+
+def test_sample_bilinear_is_scipy_linear_interpolation_with_the_border_repeated():
+    from scipy import ndimage
+
+    from registration.refine import sample_bilinear
+
+    rng = np.random.default_rng(5)
+    image = rng.random((30, 40)).astype(np.float32)
+    cols, rows = rng.uniform(-3.0, 43.0, (4, 7, 50)), rng.uniform(-3.0, 33.0, (4, 7, 50))
+    values = sample_bilinear(image, cols, rows)
+    assert values.shape == (4, 7, 50)
+    expected = ndimage.map_coordinates(image.astype(float), [rows.ravel(), cols.ravel()], order=1, mode="nearest")
+    np.testing.assert_allclose(values.ravel(), expected, atol=1e-5)
+
+
+def test_outline_cost_of_every_turn_and_shift_at_once_is_each_one_by_itself():
+    from scipy import ndimage
+
+    from registration.refine import OutlineCost, shift_grid, turn_about
+
+    rng = np.random.default_rng(6)
+    distance = (rng.random((40, 50)) * 3.0).astype(np.float32)
+    outline = rng.uniform(10.0, 20.0, (30, 2))                   # mm (x, y), pitch 0.5 mm
+    centre = outline.mean(axis=0)
+    angles = np.array([-1.0, 0.0, 2.5])
+    basis = np.linalg.qr(np.array([[1.0, 0.3], [0.2, 1.0]]))[0]
+    shifts = np.stack([shift_grid(1.0, 0.5, 2) + k for k in range(3)])                 # (3, 25, 2)
+    cost = OutlineCost(distance, turn_about(outline, centre, angles) / 0.5, basis / 0.5, cap=2.0)(shifts)
+    for a, angle in enumerate(angles):
+        cos, sin = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+        turned = centre + (outline - centre) @ np.array([[cos, sin], [-sin, cos]])
+        for s, shift in enumerate(shifts[a]):
+            x, y = (turned + basis @ shift).T / 0.5
+            value = ndimage.map_coordinates(distance.astype(float), [y, x], order=1, mode="nearest")
+            assert cost[a, s] == pytest.approx(np.minimum(value, 2.0).mean(), abs=1e-5)
