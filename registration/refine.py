@@ -46,6 +46,8 @@ OUTLINE_REFINE = 5
 OUTLINE_GAIN = 0.8
 # Turns of a flat face's outline are tried this far apart.
 OUTLINE_TURN_STEP_DEG = 0.5
+# The model's distance field has nodes this fraction of the surface's point spacing apart.
+FIELD_STEP = 0.5
 
 
 @dataclass(frozen=True)
@@ -132,10 +134,72 @@ class ModelSurface:
         self.normals = np.asarray(mesh.face_normals)[faces]
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
         self.tree = cKDTree(self.points)
+        self.mesh, self.field_step_mm = mesh, FIELD_STEP * spacing_mm
+        self._field: DistanceField | None = None
+
+    def distance(self, points: np.ndarray, cap_mm: float) -> np.ndarray:
+        """Distances (mm) of `points` (..., 3, model frame) to the mesh's surface, up to `cap_mm`.
+
+        Interpolated in a distance field of the mesh (`DistanceField`), built at the first call
+        and again only for a larger cap: one lookup for any number of points, no nearest-point query.
+        """
+        if self._field is None or self._field.reach_mm < cap_mm:
+            self._field = DistanceField.of_mesh(self.mesh, self.field_step_mm, cap_mm)
+        return np.minimum(self._field(points), cap_mm)
 
     def facing(self, rotation: np.ndarray, facing_deg: float) -> np.ndarray:
         """Indices of the points whose normal, turned by `rotation`, faces the scanner (+z)."""
         return np.nonzero(self.normals @ rotation[2] > math.cos(math.radians(facing_deg)))[0]
+
+
+class DistanceField:
+    """Distances to a mesh's surface on a regular grid in its model frame, up to a reach, interpolated trilinearly.
+
+    Parameters
+    ----------
+    values : (X, Y, Z) float32 ndarray
+        Distance (mm) at each node, at most `reach_mm`.
+    origin : (3,) ndarray
+        Position of node (0, 0, 0), model frame (mm).
+    step_mm : float
+    reach_mm : float
+        Beyond the grid, and wherever the surface is farther, the distance is this.
+    """
+
+    def __init__(self, values: np.ndarray, origin: np.ndarray, step_mm: float, reach_mm: float):
+        self.values, self.origin, self.step_mm, self.reach_mm = values, origin, step_mm, reach_mm
+
+    @classmethod
+    def of_mesh(cls, mesh, step_mm: float, reach_mm: float) -> "DistanceField":
+        """The field of `mesh` over its bounding box grown by `reach_mm` (the same mesh, step and reach: once a process)."""
+        from database.mesh import mesh_sha256
+
+        key = (mesh_sha256(mesh), step_mm, reach_mm)
+        if key not in _FIELDS:
+            import open3d as o3d
+
+            from scanner.ivc3d import raycasting_scene
+
+            low, high = np.asarray(mesh.bounds, float) + [[-reach_mm], [reach_mm]]
+            axes = [low[k] + step_mm * np.arange(int(math.ceil((high[k] - low[k]) / step_mm)) + 1) for k in range(3)]
+            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+            distance = raycasting_scene([mesh]).compute_distance(o3d.core.Tensor(nodes)).numpy()
+            values = np.minimum(distance, reach_mm).reshape([len(a) for a in axes]).astype(np.float32)
+            _FIELDS.clear()  # one mesh at a time: a field is a few MB
+            _FIELDS[key] = cls(values, low, step_mm, reach_mm)
+        return _FIELDS[key]
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Distances (mm) at `points` (..., 3, model frame): trilinear between nodes, the reach beyond the grid."""
+        from scipy import ndimage
+
+        at = ((points.reshape(-1, 3) - self.origin) / self.step_mm).T
+        values = ndimage.map_coordinates(self.values, at, order=1, mode="nearest")
+        return values.reshape(points.shape[:-1])
+
+
+# Distance fields built in this process, by mesh, step and reach.
+_FIELDS: dict[tuple[str, float, float], DistanceField] = {}
 
 
 def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelSurface,
@@ -151,19 +215,19 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_points))
     estimate = np.linalg.inv(rough_pose)
     result, target_index = None, None
-    for distance in config.correspondence_mm:
-        rotation = np.linalg.inv(estimate)[:3, :3]
-        target_index = surface.facing(rotation, config.facing_deg)
-        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
-        target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
-        kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
-        with one_open3d_thread():
+    with one_open3d_thread():
+        for distance in config.correspondence_mm:
+            rotation = np.linalg.inv(estimate)[:3, :3]
+            target_index = surface.facing(rotation, config.facing_deg)
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
+            target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
+            kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
             result = reg.registration_icp(
                 source, target, distance, estimate,
                 reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
                 reg.ICPConvergenceCriteria(relative_fitness=config.converged, relative_rmse=config.converged,
                                            max_iteration=config.iterations))
-        estimate = np.asarray(result.transformation)
+            estimate = np.asarray(result.transformation)
     pose = np.linalg.inv(estimate)
     matched = np.asarray(result.correspondence_set)
     normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
@@ -249,7 +313,8 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     The database's orientation sampling may leave out a turn about an axis the part is
     only nearly symmetric about (the bolt's hex head); this tries the turns
     `angles_deg` and keeps the one whose model surface lies closest to the scan points
-    (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query.
+    (distances to its surface truncated at `tolerance_mm`). All turns are tried in one lookup in the
+    model's distance field (`ModelSurface.distance`).
     """
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     if len(scan_points) > SPIN_POINTS:  # an even subset says as much about the turn
@@ -259,8 +324,7 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame
     # turning the model by S is turning the scan points by S^T in the model frame
     turned = np.einsum("tji,nj->tni", turns, local)
-    distance, _ = surface.tree.query(turned.reshape(-1, 3), distance_upper_bound=tolerance_mm)
-    cost = np.minimum(distance, tolerance_mm).reshape(len(turns), -1) ** 2
+    cost = surface.distance(turned, tolerance_mm) ** 2                                  # (T, N)
     best = turns[int(np.argmin(cost.mean(axis=1)))]
     result = pose.copy()
     result[:3, :3] = pose[:3, :3] @ best
