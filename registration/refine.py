@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator
 
 import numpy as np
@@ -217,10 +217,14 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     result, target_index = None, None
     with one_open3d_thread():
         for distance in config.correspondence_mm:
+            if result is not None and farthest_match_mm(scan_points, surface.points[target_index], result) < distance:
+                continue  # this round would match what the last one did: it ends where the last one converged
             rotation = np.linalg.inv(estimate)[:3, :3]
-            target_index = surface.facing(rotation, config.facing_deg)
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
-            target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
+            facing = surface.facing(rotation, config.facing_deg)
+            if target_index is None or not np.array_equal(facing, target_index):  # else the last round's target
+                target_index = facing
+                target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
+                target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
             kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
             result = reg.registration_icp(
                 source, target, distance, estimate,
@@ -233,6 +237,37 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
     guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
     return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), weak.shape[1], clamped, weak)
+
+
+def farthest_match_mm(scan_points: np.ndarray, target_points: np.ndarray, result) -> float:
+    """The longest of an ICP result's correspondences (scan point at its transformation to target point), mm."""
+    matched = np.asarray(result.correspondence_set)
+    if not len(matched):
+        return math.inf
+    transform = np.asarray(result.transformation)
+    moved = scan_points[matched[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
+    return float(np.sqrt(((moved - target_points[matched[:, 1]]) ** 2).sum(axis=1).max()))
+
+
+def refine_spun(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelSurface, config: RefineConfig,
+                axis: np.ndarray, period_deg: float) -> Refinement:
+    """`refine_pose` for a part sampled as round about `axis` (model frame) that is not (the bolt's hex head).
+
+    1. the turn about the axis that fits best (`best_spin`), every two spin steps over one
+       period of the part's own symmetry (the hexagon's 60 deg);
+    2. ICP (`refine_pose`);
+    3. the turn again, every spin step, now that the axis is right; where it turns the part,
+       ICP settles once more in its last two rounds (a wrong turn may have held the axis off
+       by a degree or two); where it keeps the turn there is nothing to settle.
+    """
+    turns = np.arange(0.0, period_deg, 2 * config.spin_step_deg)
+    start = best_spin(scan_points, rough_pose, surface, axis, turns, config.correspondence_mm[0])
+    refined = refine_pose(scan_points, start, surface, config)
+    turns = np.arange(0.0, period_deg, config.spin_step_deg)
+    turned = best_spin(scan_points, refined.pose, surface, axis, turns, config.correspondence_mm[-1])
+    if np.array_equal(turned, refined.pose):
+        return refined
+    return refine_pose(scan_points, turned, surface, replace(config, correspondence_mm=config.correspondence_mm[-2:]))
 
 
 @contextmanager
