@@ -29,7 +29,6 @@ from typing import Iterator
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 # Scan points the spin search compares at most.
@@ -130,10 +129,10 @@ class ModelSurface:
 
     def __init__(self, mesh, spacing_mm: float, seed: int = 0):
         count = max(MIN_SURFACE_POINTS, int(math.ceil(mesh.area / spacing_mm**2)))
-        self.points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
-        self.normals = np.asarray(mesh.face_normals)[faces]
+        points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
+        self.points = np.asarray(points, float)      # plain arrays: trimesh's tracked ones cost a call per slice
+        self.normals = np.asarray(mesh.face_normals, float)[faces]
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        self.tree = cKDTree(self.points)
         self.mesh, self.field_step_mm = mesh, FIELD_STEP * spacing_mm
         self._field: DistanceField | None = None
 
@@ -270,6 +269,14 @@ def refine_spun(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     return refine_pose(scan_points, turned, surface, replace(config, correspondence_mm=config.correspondence_mm[-2:]))
 
 
+def invert_rigid(transform: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4 x 4 transform (rotation transposed, translation turned back)."""
+    inverse = np.eye(4)
+    inverse[:3, :3] = transform[:3, :3].T
+    inverse[:3, 3] = -transform[:3, :3].T @ transform[:3, 3]
+    return inverse
+
+
 @contextmanager
 def one_open3d_thread() -> Iterator[None]:
     """Run the block with Open3D limited to one thread, then give back the limit it had.
@@ -331,10 +338,11 @@ def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndar
     if length > config.max_shift_mm:
         shift *= config.max_shift_mm / length
         clamped = True
-    turn = Rotation.from_matrix(pose[:3, :3] @ rough_pose[:3, :3].T)
-    angle = math.degrees(turn.magnitude())
+    relative = pose[:3, :3] @ rough_pose[:3, :3].T
+    angle = math.degrees(math.acos(min(1.0, max(-1.0, (float(np.trace(relative)) - 1.0) / 2.0))))
     if angle > config.max_turn_deg:
-        turn = Rotation.from_rotvec(turn.as_rotvec() * config.max_turn_deg / angle)
+        turn = Rotation.from_matrix(relative)
+        turn = Rotation.from_rotvec(turn.as_rotvec() * config.max_turn_deg / math.degrees(turn.magnitude()))
         guarded[:3, :3] = turn.as_matrix() @ rough_pose[:3, :3]
         clamped = True
     guarded[:3, 3] = rough_pose[:3, 3] + shift
@@ -355,7 +363,7 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     if len(scan_points) > SPIN_POINTS:  # an even subset says as much about the turn
         scan_points = scan_points[np.linspace(0, len(scan_points) - 1, SPIN_POINTS).astype(int)]
     turns = Rotation.from_rotvec(np.outer(np.radians(angles_deg), axis)).as_matrix()    # (T, 3, 3)
-    inverse = np.linalg.inv(pose)
+    inverse = invert_rigid(pose)
     local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame
     # turning the model by S is turning the scan points by S^T in the model frame
     turned = np.einsum("tji,nj->tni", turns, local)
