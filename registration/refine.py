@@ -3,7 +3,8 @@
 Open3D's point-to-plane ICP with a robust (Tukey) kernel aligns the scan points
 near the posed model to points sampled on the mesh that face the scanner, in a few
 rounds of shrinking correspondence distance; each round recomputes which model
-points face the scanner.
+points face the scanner, and a round is skipped where the last one's matches all lie
+within its distance already (it would start and end where the last one did).
 
 A part seen from one side may not pin down all six degrees of freedom: the flat top
 of a bolt standing on its head lets ICP slide sideways by centimetres. After ICP the
