@@ -25,7 +25,7 @@ from scanner.spikes import SpikeConfig, remove_spikes
 
 from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
-from .refine import ModelSurface, RefineConfig, align_outline, refine_pose, refine_spun
+from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
 from .rim import RimConfig, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
@@ -375,16 +375,25 @@ class Locator:
     def refine(self, state: ScanState, points: np.ndarray, rough_pose: np.ndarray):
         """ICP from the rough pose, with the turn about the axis the sampling skipped, and the outline.
 
-        1.-3. ICP (`refine_pose`); for a part sampled as round that is not, with the turn about
-           its axis that the sampling skipped (`refine_spun`);
+        1. the turn that fits best, every two spin steps over one period (the hexagon's 60 deg);
+        2. ICP (`refine_pose`);
+        3. the turn again, every spin step, now that the axis is right; a wrong turn may have
+           held the axis off by a degree or two, so ICP settles once more;
         4. where ICP could not observe a translation (a flat top, a bare shank), the outline
            is laid on the scan's edges (`align_outline`).
         """
         config = self.config.refine
+        start = rough_pose
         if self.spin_period_deg:
-            refined = refine_spun(points, rough_pose, self.surface, config, self.symmetry.axis, self.spin_period_deg)
-        else:
-            refined = refine_pose(points, rough_pose, self.surface, config)
+            turns = np.arange(0.0, self.spin_period_deg, 2 * config.spin_step_deg)
+            start = best_spin(points, start, self.surface, self.symmetry.axis, turns, config.correspondence_mm[0])
+        refined = refine_pose(points, start, self.surface, config)
+        if self.spin_period_deg:
+            turns = np.arange(0.0, self.spin_period_deg, config.spin_step_deg)
+            turned = best_spin(points, refined.pose, self.surface, self.symmetry.axis, turns,
+                               config.correspondence_mm[-1])
+            settle = replace(config, correspondence_mm=config.correspondence_mm[-2:])
+            refined = refine_pose(points, turned, self.surface, settle)
         if refined.unobserved:
             refined.pose = align_outline(refined.pose, refined.weak, state.heights,
                                          self.model.heights(refined.pose, state.calibration), state.calibration,

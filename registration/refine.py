@@ -3,8 +3,7 @@
 Open3D's point-to-plane ICP with a robust (Tukey) kernel aligns the scan points
 near the posed model to points sampled on the mesh that face the scanner, in a few
 rounds of shrinking correspondence distance; each round recomputes which model
-points face the scanner, and a round is skipped where the last one's matches all lie
-within its distance already (it would start and end where the last one did).
+points face the scanner.
 
 A part seen from one side may not pin down all six degrees of freedom: the flat top
 of a bolt standing on its head lets ICP slide sideways by centimetres. After ICP the
@@ -25,11 +24,12 @@ from __future__ import annotations
 import math
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 # Scan points the spin search compares at most.
@@ -46,8 +46,6 @@ OUTLINE_REFINE = 5
 OUTLINE_GAIN = 0.8
 # Turns of a flat face's outline are tried this far apart.
 OUTLINE_TURN_STEP_DEG = 0.5
-# The model's distance field has nodes this fraction of the surface's point spacing apart.
-FIELD_STEP = 0.5
 
 
 @dataclass(frozen=True)
@@ -134,72 +132,11 @@ class ModelSurface:
         self.points = np.asarray(points, float)      # plain arrays: trimesh's tracked ones cost a call per slice
         self.normals = np.asarray(mesh.face_normals, float)[faces]
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        self.mesh, self.field_step_mm = mesh, FIELD_STEP * spacing_mm
-        self._field: DistanceField | None = None
-
-    def distance(self, points: np.ndarray, cap_mm: float) -> np.ndarray:
-        """Distances (mm) of `points` (..., 3, model frame) to the mesh's surface, up to `cap_mm`.
-
-        Interpolated in a distance field of the mesh (`DistanceField`), built at the first call
-        and again only for a larger cap: one lookup for any number of points, no nearest-point query.
-        """
-        if self._field is None or self._field.reach_mm < cap_mm:
-            self._field = DistanceField.of_mesh(self.mesh, self.field_step_mm, cap_mm)
-        return np.minimum(self._field(points), cap_mm)
+        self.tree = cKDTree(self.points)
 
     def facing(self, rotation: np.ndarray, facing_deg: float) -> np.ndarray:
         """Indices of the points whose normal, turned by `rotation`, faces the scanner (+z)."""
         return np.nonzero(self.normals @ rotation[2] > math.cos(math.radians(facing_deg)))[0]
-
-
-class DistanceField:
-    """Distances to a mesh's surface on a regular grid in its model frame, up to a reach, interpolated trilinearly.
-
-    Parameters
-    ----------
-    values : (X, Y, Z) float32 ndarray
-        Distance (mm) at each node, at most `reach_mm`.
-    origin : (3,) ndarray
-        Position of node (0, 0, 0), model frame (mm).
-    step_mm : float
-    reach_mm : float
-        Beyond the grid, and wherever the surface is farther, the distance is this.
-    """
-
-    def __init__(self, values: np.ndarray, origin: np.ndarray, step_mm: float, reach_mm: float):
-        self.values, self.origin, self.step_mm, self.reach_mm = values, origin, step_mm, reach_mm
-
-    @classmethod
-    def of_mesh(cls, mesh, step_mm: float, reach_mm: float) -> "DistanceField":
-        """The field of `mesh` over its bounding box grown by `reach_mm` (the same mesh, step and reach: once a process)."""
-        from database.mesh import mesh_sha256
-
-        key = (mesh_sha256(mesh), step_mm, reach_mm)
-        if key not in _FIELDS:
-            import open3d as o3d
-
-            from scanner.ivc3d import raycasting_scene
-
-            low, high = np.asarray(mesh.bounds, float) + [[-reach_mm], [reach_mm]]
-            axes = [low[k] + step_mm * np.arange(int(math.ceil((high[k] - low[k]) / step_mm)) + 1) for k in range(3)]
-            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
-            distance = raycasting_scene([mesh]).compute_distance(o3d.core.Tensor(nodes)).numpy()
-            values = np.minimum(distance, reach_mm).reshape([len(a) for a in axes]).astype(np.float32)
-            _FIELDS.clear()  # one mesh at a time: a field is a few MB
-            _FIELDS[key] = cls(values, low, step_mm, reach_mm)
-        return _FIELDS[key]
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """Distances (mm) at `points` (..., 3, model frame): trilinear between nodes, the reach beyond the grid."""
-        from scipy import ndimage
-
-        at = ((points.reshape(-1, 3) - self.origin) / self.step_mm).T
-        values = ndimage.map_coordinates(self.values, at, order=1, mode="nearest")
-        return values.reshape(points.shape[:-1])
-
-
-# Distance fields built in this process, by mesh, step and reach.
-_FIELDS: dict[tuple[str, float, float], DistanceField] = {}
 
 
 def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelSurface,
@@ -217,8 +154,6 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     result, target_index = None, None
     with one_open3d_thread():
         for distance in config.correspondence_mm:
-            if result is not None and farthest_match_mm(scan_points, surface.points[target_index], result) < distance:
-                continue  # this round would match what the last one did: it ends where the last one converged
             rotation = np.linalg.inv(estimate)[:3, :3]
             facing = surface.facing(rotation, config.facing_deg)
             if target_index is None or not np.array_equal(facing, target_index):  # else the last round's target
@@ -237,45 +172,6 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
     guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
     return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), weak.shape[1], clamped, weak)
-
-
-def farthest_match_mm(scan_points: np.ndarray, target_points: np.ndarray, result) -> float:
-    """The longest of an ICP result's correspondences (scan point at its transformation to target point), mm."""
-    matched = np.asarray(result.correspondence_set)
-    if not len(matched):
-        return math.inf
-    transform = np.asarray(result.transformation)
-    moved = scan_points[matched[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
-    return float(np.sqrt(((moved - target_points[matched[:, 1]]) ** 2).sum(axis=1).max()))
-
-
-def refine_spun(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelSurface, config: RefineConfig,
-                axis: np.ndarray, period_deg: float) -> Refinement:
-    """`refine_pose` for a part sampled as round about `axis` (model frame) that is not (the bolt's hex head).
-
-    1. the turn about the axis that fits best (`best_spin`), every two spin steps over one
-       period of the part's own symmetry (the hexagon's 60 deg);
-    2. ICP (`refine_pose`);
-    3. the turn again, every spin step, now that the axis is right; where it turns the part,
-       ICP settles once more in its last two rounds (a wrong turn may have held the axis off
-       by a degree or two); where it keeps the turn there is nothing to settle.
-    """
-    turns = np.arange(0.0, period_deg, 2 * config.spin_step_deg)
-    start = best_spin(scan_points, rough_pose, surface, axis, turns, config.correspondence_mm[0])
-    refined = refine_pose(scan_points, start, surface, config)
-    turns = np.arange(0.0, period_deg, config.spin_step_deg)
-    turned = best_spin(scan_points, refined.pose, surface, axis, turns, config.correspondence_mm[-1])
-    if np.array_equal(turned, refined.pose):
-        return refined
-    return refine_pose(scan_points, turned, surface, replace(config, correspondence_mm=config.correspondence_mm[-2:]))
-
-
-def invert_rigid(transform: np.ndarray) -> np.ndarray:
-    """The inverse of a rigid 4 x 4 transform (rotation transposed, translation turned back)."""
-    inverse = np.eye(4)
-    inverse[:3, :3] = transform[:3, :3].T
-    inverse[:3, 3] = -transform[:3, :3].T @ transform[:3, 3]
-    return inverse
 
 
 @contextmanager
@@ -357,18 +253,18 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     The database's orientation sampling may leave out a turn about an axis the part is
     only nearly symmetric about (the bolt's hex head); this tries the turns
     `angles_deg` and keeps the one whose model surface lies closest to the scan points
-    (distances to its surface truncated at `tolerance_mm`). All turns are tried in one lookup in the
-    model's distance field (`ModelSurface.distance`).
+    (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query.
     """
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     if len(scan_points) > SPIN_POINTS:  # an even subset says as much about the turn
         scan_points = scan_points[np.linspace(0, len(scan_points) - 1, SPIN_POINTS).astype(int)]
     turns = Rotation.from_rotvec(np.outer(np.radians(angles_deg), axis)).as_matrix()    # (T, 3, 3)
-    inverse = invert_rigid(pose)
+    inverse = np.linalg.inv(pose)
     local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame
     # turning the model by S is turning the scan points by S^T in the model frame
     turned = np.einsum("tji,nj->tni", turns, local)
-    cost = surface.distance(turned, tolerance_mm) ** 2                                  # (T, N)
+    distance, _ = surface.tree.query(turned.reshape(-1, 3), distance_upper_bound=tolerance_mm)
+    cost = np.minimum(distance, tolerance_mm).reshape(len(turns), -1) ** 2
     best = turns[int(np.argmin(cost.mean(axis=1)))]
     result = pose.copy()
     result[:3, :3] = pose[:3, :3] @ best

@@ -12,8 +12,7 @@ from scipy.spatial.transform import Rotation
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.refine import (ModelSurface, RefineConfig, align_outline, best_spin, guard_translation, refine_pose,
-                                refine_spun)
+from registration.refine import ModelSurface, RefineConfig, align_outline, best_spin, guard_translation, refine_pose
 from registration.verify import PosedModel
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -218,34 +217,6 @@ def test_best_spin_keeps_the_pose_when_no_turn_is_better(bolt, config, surface):
     points = _scan_points(bolt, truth)
     back = best_spin(points, truth, surface, Z, np.arange(-10.0, 10.1, 2.5), config.correspondence_mm[-1])
     np.testing.assert_allclose(back, truth, atol=1e-12)
-
-
-@pytest.mark.parametrize("turn", [0.0, 25.0])
-def test_refine_spun_recovers_a_tilted_shifted_pose_turned_about_the_axis(bolt, config, surface, turn):
-    truth = lying_pose(bolt.mesh, 50.0, 50.0, 40.0, 10.0)
-    points = _scan_points(bolt, truth)
-    rough = _perturbed(truth, np.random.default_rng(11))
-    rough[:3, :3] = rough[:3, :3] @ _rz(turn)
-    refined = refine_spun(points, rough, surface, config, Z, 60.0)
-    assert translation_error_mm(refined.pose, truth) < 0.1
-    assert rotation_error_deg(refined.pose, truth, HEX) < 0.5
-    assert refined.unobserved == 0 and not refined.clamped
-
-
-def test_model_surface_distance_is_the_distance_to_the_mesh(bolt, surface):
-    import open3d as o3d
-
-    from scanner.ivc3d import raycasting_scene
-
-    rng = np.random.default_rng(8)
-    points = surface.points[rng.integers(0, len(surface.points), 400)] + rng.normal(scale=0.8, size=(400, 3))
-    exact = raycasting_scene([bolt.mesh]).compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
-    distance = surface.distance(points.reshape(20, 20, 3), 2.0)
-    assert distance.shape == (20, 20)
-    np.testing.assert_allclose(distance.ravel(), np.minimum(exact, 2.0), atol=0.12)   # trilinear, nodes 0.25 mm apart
-    assert np.abs(distance.ravel() - np.minimum(exact, 2.0)).mean() < 0.03
-    assert surface.distance(np.array([[100.0, 0.0, 0.0]]), 2.0)[0] == 2.0   # off the grid: the reach
-    assert surface.distance(points[:5], 0.5).max() <= 0.5
 
 
 def test_refine_config_for_database_bounds_the_motion(config):
