@@ -11,7 +11,7 @@ from database.build import DatabaseConfig, build_database
 from database.mesh import mesh_sha256
 from database.render import TemplateGrid, render_templates
 from database.sampling import so3_rotations
-from database.store import ARRAYS, FORMAT_VERSION, TEMPLATE_ARRAYS, TREE_ARRAYS, CompactTemplates, DatabaseError, TemplateDatabase
+from database.store import ARRAYS, FORMAT_VERSION, TEMPLATE_ARRAYS, CompactTemplates, DatabaseError, TemplateDatabase
 from scanner.calibration import Calibration
 from scanner.parts import bundled_bolt
 
@@ -111,7 +111,7 @@ def test_round_trip_keeps_the_mesh(saved):
 def test_saved_header_records_version_grid_step_and_checksum(saved):
     with np.load(saved) as data:
         header = json.loads(str(data["header"]))
-        assert set(ARRAYS) | set(TREE_ARRAYS) | {"header"} == set(data.files)
+        assert set(ARRAYS) | {"header"} == set(data.files)   # no view tree unless one was built
     assert header["format_version"] == FORMAT_VERSION == 2
     assert len(header["sha256"]) == 64
     assert header["calibration"] == Calibration().to_dict()
