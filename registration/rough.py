@@ -798,88 +798,40 @@ def footprint_error(pixels: TemplatePixels, window: SearchWindow, placed: np.nda
                     min_coverage: float, robust_mm: float | None, min_iou: float) -> np.ndarray:
     """`placement_error` of each template (n) at its own placements `placed` (n, S, 2), from its pixel list.
 
-    One compiled pass (`gathered_error`) reads each template's footprint pixels at each
-    placement, where numpy made a dozen (n, S, L) arrays of them.
-
     Returns
     -------
     (n, S) ndarray, mm
     """
+    width = window.heights.shape[1]
+    index = ((placed[..., 0:1] + pixels.rows[:, None, :]) * width
+             + placed[..., 1:2] + pixels.cols[:, None, :])                     # (n, S, L)
+    used = pixels.used[:, None, :]
+    valid = window.valid.ravel()[index] & used
+    candidate = window.candidate.ravel()[index] & used
+    values = window.heights.ravel()[index]
     # candidate pixels anywhere under the template's box, for the union
     table = np.pad(window.candidate.astype(np.int64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
     r, c = placed[..., 0], placed[..., 1]
     h, w = shape
     in_box = table[r + h, c + w] - table[r, c + w] - table[r + h, c] + table[r, c]
-    return gathered_error(pixels.rows, pixels.cols, pixels.used, pixels.inner, pixels.depth,
-                          np.ascontiguousarray(placed, dtype=np.int64), window.heights.ravel(),
-                          window.valid.ravel(), window.candidate.ravel(), window.heights.shape[1], in_box,
-                          -1.0 if robust_mm is None else float(robust_mm), TRUNCATION_ROUNDS, float(min_coverage),
-                          float(min_iou), MIN_OVERLAP_PX)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def gathered_error(rows, cols, used, inner, depth, placed, heights, valid, candidate, width, in_box, limit, rounds,
-                   min_coverage, min_iou, min_overlap):  # pragma: no cover - compiled
-    """``rms / IoU`` of template i at placement (i, s), over its footprint pixels (see `footprint_error`).
-
-    rms is the depth error over the inner pixels the scan shows, the offset between scan
-    and template the mean residual pulled by `rounds` clipped means toward the bulk, each
-    residual counting at most `limit` mm (none where `limit` < 0), in float64.
-    """
-    n, m = placed.shape[0], placed.shape[1]
-    length = rows.shape[1]
-    error = np.empty((n, m), np.float64)
-    residual = np.empty(length, np.float64)
-    for i in range(n):
-        footprint = 0
-        for p in range(length):
-            footprint += used[i, p]
-        footprint = max(footprint, 1)
-        for j in range(m):
-            top, left = placed[i, j, 0], placed[i, j, 1]
-            overlap = 0
-            shared = 0
-            count = 0
-            total = 0.0
-            for p in range(length):
-                if not used[i, p]:
-                    residual[p] = np.nan
-                    continue
-                k = (top + rows[i, p]) * width + left + cols[i, p]
-                if candidate[k]:
-                    shared += 1
-                if not valid[k]:
-                    residual[p] = np.nan
-                    continue
-                overlap += 1
-                if inner[i, p]:
-                    residual[p] = heights[k] - depth[i, p]
-                    total += residual[p]
-                    count += 1
-                else:
-                    residual[p] = np.nan
-            denominator = max(count, 1)
-            offset = total / denominator
-            if limit >= 0:
-                for _ in range(rounds):
-                    pull = 0.0
-                    for p in range(length):
-                        if residual[p] == residual[p]:  # not NaN: an inner pixel the scan shows
-                            pull += min(max(residual[p] - offset, -limit), limit)
-                    offset += pull / denominator
-            squares = 0.0
-            for p in range(length):
-                if residual[p] == residual[p]:
-                    d = (residual[p] - offset) ** 2
-                    squares += min(d, limit * limit) if limit >= 0 else d
-            rms = np.sqrt(squares / denominator)
-            iou = shared / max(overlap + in_box[i, j] - shared, 1)
-            coverage = overlap / footprint
-            if coverage >= min_coverage and iou > min_iou and count >= min_overlap:
-                error[i, j] = rms / max(iou, 1e-6)
-            else:
-                error[i, j] = np.inf
-    return error
+    inner = valid & pixels.inner[:, None, :]
+    count = np.maximum(inner.sum(axis=-1), 1)
+    residual = (values - pixels.depth[:, None, :]).astype(np.float32)
+    weight = inner.astype(np.float32)
+    offset = (weight * residual).sum(axis=-1) / count
+    if robust_mm is not None:
+        limit = np.float32(robust_mm)
+        for _ in range(TRUNCATION_ROUNDS):
+            offset += (weight * np.clip(residual - offset[..., None], -limit, limit)).sum(axis=-1) / count
+        squared = np.minimum(np.square(residual - offset[..., None]), limit * limit)
+    else:
+        squared = np.square(residual - offset[..., None])
+    rms = np.sqrt((weight * squared).sum(axis=-1) / count)
+    overlap, shared = valid.sum(axis=-1), candidate.sum(axis=-1)
+    iou = shared / np.maximum(overlap + in_box - shared, 1)
+    coverage = overlap / np.maximum(pixels.used.sum(axis=1)[:, None], 1)
+    ok = (coverage >= min_coverage) & (iou > min_iou) & (inner.sum(axis=-1) >= MIN_OVERLAP_PX)
+    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
 
 
 def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, corner: np.ndarray,
