@@ -56,6 +56,10 @@ OUTLINE_BLOCK_SHARE = 0.5
 VIEW_TOLERANCE = 1e-6
 # Clipped means that pull the offset of the robust depth error toward the bulk of the pixels.
 TRUNCATION_ROUNDS = 2
+# numpy sums a contiguous run of more values than this as two halves (its pairwise summation's block).
+PAIRWISE_BLOCK = 128
+# Runs pending in `pairwise_sum`: three per halving, 40 halvings are more than any array has.
+PAIRWISE_STACK = 128
 # Masked NCC is undefined over fewer pixels than this, or on a flat patch.
 MIN_OVERLAP_PX = 8
 MIN_VARIANCE = 1e-9
@@ -798,40 +802,147 @@ def footprint_error(pixels: TemplatePixels, window: SearchWindow, placed: np.nda
                     min_coverage: float, robust_mm: float | None, min_iou: float) -> np.ndarray:
     """`placement_error` of each template (n) at its own placements `placed` (n, S, 2), from its pixel list.
 
+    The depth error is a robust mean: the offset between scan and template starts at the
+    mean residual over the inner pixels the scan shows and is pulled `TRUNCATION_ROUNDS`
+    times toward the bulk by clipped means, each residual counting at most `robust_mm`.
+    Two compiled passes read the pixels (`gather_residuals`) and make the error of them
+    (`truncated_error`); between them numpy sums the float32 residuals, as it always did,
+    so that every number is the same to the bit (tests/test_rough.py).
+
     Returns
     -------
     (n, S) ndarray, mm
     """
-    width = window.heights.shape[1]
-    index = ((placed[..., 0:1] + pixels.rows[:, None, :]) * width
-             + placed[..., 1:2] + pixels.cols[:, None, :])                     # (n, S, L)
-    used = pixels.used[:, None, :]
-    valid = window.valid.ravel()[index] & used
-    candidate = window.candidate.ravel()[index] & used
-    values = window.heights.ravel()[index]
     # candidate pixels anywhere under the template's box, for the union
     table = np.pad(window.candidate.astype(np.int64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
     r, c = placed[..., 0], placed[..., 1]
     h, w = shape
     in_box = table[r + h, c + w] - table[r, c + w] - table[r + h, c] + table[r, c]
-    inner = valid & pixels.inner[:, None, :]
-    count = np.maximum(inner.sum(axis=-1), 1)
-    residual = (values - pixels.depth[:, None, :]).astype(np.float32)
-    weight = inner.astype(np.float32)
+    residual, weight, inner, overlap, shared = gather_residuals(
+        pixels.rows, pixels.cols, pixels.used, pixels.inner, pixels.depth, np.ascontiguousarray(placed, np.int64),
+        window.heights.ravel(), window.valid.ravel(), window.candidate.ravel(), window.heights.shape[1])
+    count = np.maximum(inner, 1)
     offset = (weight * residual).sum(axis=-1) / count
-    if robust_mm is not None:
-        limit = np.float32(robust_mm)
-        for _ in range(TRUNCATION_ROUNDS):
-            offset += (weight * np.clip(residual - offset[..., None], -limit, limit)).sum(axis=-1) / count
-        squared = np.minimum(np.square(residual - offset[..., None]), limit * limit)
-    else:
-        squared = np.square(residual - offset[..., None])
-    rms = np.sqrt((weight * squared).sum(axis=-1) / count)
-    overlap, shared = valid.sum(axis=-1), candidate.sum(axis=-1)
-    iou = shared / np.maximum(overlap + in_box - shared, 1)
-    coverage = overlap / np.maximum(pixels.used.sum(axis=1)[:, None], 1)
-    ok = (coverage >= min_coverage) & (iou > min_iou) & (inner.sum(axis=-1) >= MIN_OVERLAP_PX)
-    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+    return truncated_error(residual, weight, offset, count, inner, overlap, shared, in_box,
+                           pixels.used.sum(axis=1), np.float32(-1.0 if robust_mm is None else robust_mm),
+                           robust_mm is not None, TRUNCATION_ROUNDS, float(min_coverage), float(min_iou),
+                           MIN_OVERLAP_PX)
+
+
+@njit(cache=True, nogil=True)
+def gather_residuals(rows, cols, used, inner, depth, placed, heights, valid, candidate,
+                     width):  # pragma: no cover - compiled
+    """Template i's footprint pixels at placement (i, s): the float32 residuals (scan less template) and weights
+    (1 on the inner pixels the scan shows), and per placement the inner pixels compared, the footprint pixels the
+    scan shows and those of the candidate."""
+    n, m, length = placed.shape[0], placed.shape[1], rows.shape[1]
+    residual = np.empty((n, m, length), np.float32)
+    weight = np.zeros((n, m, length), np.float32)
+    compared = np.zeros((n, m), np.int64)
+    overlap = np.zeros((n, m), np.int64)
+    shared = np.zeros((n, m), np.int64)
+    for i in range(n):
+        for j in range(m):
+            top, left = placed[i, j, 0], placed[i, j, 1]
+            for p in range(length):
+                k = (top + rows[i, p]) * width + left + cols[i, p]
+                residual[i, j, p] = np.float32(heights[k] - np.float64(depth[i, p]))
+                if used[i, p]:
+                    if candidate[k]:
+                        shared[i, j] += 1
+                    if valid[k]:
+                        overlap[i, j] += 1
+                        if inner[i, p]:
+                            weight[i, j, p] = 1.0
+                            compared[i, j] += 1
+    return residual, weight, compared, overlap, shared
+
+
+@njit(cache=True, nogil=True)
+def block_sum(values, first, count):  # pragma: no cover - compiled
+    """numpy's sum of at most `PAIRWISE_BLOCK` float64 values: one by one below eight, else eight accumulators."""
+    if count < 8:
+        total = 0.0
+        for i in range(count):
+            total += values[first + i]
+        return total
+    r = values[first:first + 8].copy()
+    i = 8
+    while i < count - count % 8:
+        for k in range(8):
+            r[k] += values[first + i + k]
+        i += 8
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < count:
+        total += values[first + i]
+        i += 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def pairwise_sum(values, first, count):  # pragma: no cover - compiled
+    """``values[first:first + count].sum()`` of a float64 array, summed as numpy sums it, so that the total is
+    numpy's to the bit: a run longer than `PAIRWISE_BLOCK` is the sum of its two halves (the first a multiple
+    of eight long), each summed so. numba does not cache recursive functions safely: the halving is a loop
+    over a stack of runs, and the halves' sums are added as the recursion would add them."""
+    starts = np.empty(PAIRWISE_STACK, np.int64)
+    lengths = np.empty(PAIRWISE_STACK, np.int64)
+    joins = np.empty(PAIRWISE_STACK, np.bool_)
+    sums = np.empty(PAIRWISE_STACK, np.float64)
+    starts[0], lengths[0], joins[0] = first, count, False
+    top, done = 1, 0
+    while top > 0:
+        top -= 1
+        start, length, join = starts[top], lengths[top], joins[top]
+        if join:                                   # both halves summed: add them, first + second
+            done -= 1
+            sums[done - 1] = sums[done - 1] + sums[done]
+        elif length <= PAIRWISE_BLOCK:
+            sums[done] = block_sum(values, start, length)
+            done += 1
+        else:
+            half = length // 2
+            half -= half % 8
+            starts[top], lengths[top], joins[top] = start, length, True
+            starts[top + 1], lengths[top + 1], joins[top + 1] = start + half, length - half, False
+            starts[top + 2], lengths[top + 2], joins[top + 2] = start, half, False
+            top += 3
+    return sums[0]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def truncated_error(residual, weight, offset, count, inner, overlap, shared, in_box, footprint, limit, truncate,
+                    rounds, min_coverage, min_iou, min_overlap):  # pragma: no cover - compiled
+    """``rms / IoU`` from the gathered residuals (see `footprint_error`), in numpy's order and precision."""
+    n, m, length = residual.shape
+    error = np.empty((n, m), np.float64)
+    terms = np.empty(length, np.float64)
+    low, high, squared_limit = np.float64(-limit), np.float64(limit), np.float64(limit * limit)
+    for i in range(n):
+        covered = footprint[i] if footprint[i] > 1 else 1
+        for j in range(m):
+            mean = offset[i, j]
+            if truncate:
+                for _ in range(rounds):
+                    for p in range(length):
+                        d = np.float64(residual[i, j, p]) - mean
+                        terms[p] = np.float64(weight[i, j, p]) * min(max(d, low), high)
+                    mean += pairwise_sum(terms, 0, length) / count[i, j]
+            for p in range(length):
+                d = np.float64(residual[i, j, p]) - mean
+                square = d * d
+                if truncate:
+                    square = min(square, squared_limit)
+                terms[p] = np.float64(weight[i, j, p]) * square
+            rms = np.sqrt(pairwise_sum(terms, 0, length) / count[i, j])
+            union = overlap[i, j] + in_box[i, j] - shared[i, j]
+            iou = shared[i, j] / (union if union > 1 else 1)
+            coverage = overlap[i, j] / covered
+            if coverage >= min_coverage and iou > min_iou and inner[i, j] >= min_overlap:
+                error[i, j] = rms / (iou if iou > 1e-6 else 1e-6)
+            else:
+                error[i, j] = np.inf
+    return error
 
 
 def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, corner: np.ndarray,

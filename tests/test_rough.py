@@ -473,3 +473,63 @@ def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
     assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
     assert np.isfinite(compiled).sum() > k * s // 4   # most placements are scored
     np.testing.assert_array_equal(compiled, reference)
+
+
+def _footprint_error_in_numpy(pixels, window, placed, shape, min_coverage, robust_mm, min_iou):
+    """footprint_error as binpick wrote it with numpy before its passes were compiled: the reference."""
+    from registration.rough import MIN_OVERLAP_PX, TRUNCATION_ROUNDS
+
+    width = window.heights.shape[1]
+    index = ((placed[..., 0:1] + pixels.rows[:, None, :]) * width + placed[..., 1:2] + pixels.cols[:, None, :])
+    used = pixels.used[:, None, :]
+    valid = window.valid.ravel()[index] & used
+    candidate = window.candidate.ravel()[index] & used
+    values = window.heights.ravel()[index]
+    table = np.pad(window.candidate.astype(np.int64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    r, c = placed[..., 0], placed[..., 1]
+    h, w = shape
+    in_box = table[r + h, c + w] - table[r, c + w] - table[r + h, c] + table[r, c]
+    inner = valid & pixels.inner[:, None, :]
+    count = np.maximum(inner.sum(axis=-1), 1)
+    residual = (values - pixels.depth[:, None, :]).astype(np.float32)
+    weight = inner.astype(np.float32)
+    offset = (weight * residual).sum(axis=-1) / count
+    if robust_mm is not None:
+        limit = np.float32(robust_mm)
+        for _ in range(TRUNCATION_ROUNDS):
+            offset += (weight * np.clip(residual - offset[..., None], -limit, limit)).sum(axis=-1) / count
+        squared = np.minimum(np.square(residual - offset[..., None]), limit * limit)
+    else:
+        squared = np.square(residual - offset[..., None])
+    rms = np.sqrt((weight * squared).sum(axis=-1) / count)
+    overlap, shared = valid.sum(axis=-1), candidate.sum(axis=-1)
+    iou = shared / np.maximum(overlap + in_box - shared, 1)
+    coverage = overlap / np.maximum(pixels.used.sum(axis=1)[:, None], 1)
+    ok = (coverage >= min_coverage) & (iou > min_iou) & (inner.sum(axis=-1) >= MIN_OVERLAP_PX)
+    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+
+
+@pytest.mark.parametrize("robust_mm, shape", [(None, (9, 11)), (0.8, (9, 11)), (2.0, (45, 41)), (2.0, (23, 7))])
+def test_compiled_fine_search_error_is_numpys_to_the_bit(robust_mm, shape):
+    """The fine search's compiled passes give numpy's numbers exactly, infinities included: its ranking of
+    near-equal placements must not move (a float64 version moved a plate pick)."""
+    from registration.rough import TemplatePixels, footprint_error
+
+    rng = np.random.default_rng(22 + shape[0])
+    k = 6
+    depth = rng.normal(4.0, 1.5, (k, *shape)).astype(np.float32)
+    mask = rng.random((k, *shape)) < 0.8
+    mask[1, :, :] = False
+    mask[1, 4, 5] = True                                          # one pixel: too few to compare
+    pixels = TemplatePixels.of(depth, mask, edge_px=1)
+    heights = 20.0 + rng.normal(0.0, 1.0, (shape[0] + 20, shape[1] + 24))
+    valid = rng.random(heights.shape) < 0.85
+    candidate = valid & (rng.random(heights.shape) < 0.7)
+    window = SearchWindow(np.where(valid, heights, 0.0), valid, candidate, 0, 0)
+    placed = rng.integers(0, 20, size=(k, 9, 2))
+    compiled = footprint_error(pixels, window, placed, shape, 0.4, robust_mm, 0.1)
+    reference = _footprint_error_in_numpy(pixels, window, placed, shape, 0.4, robust_mm, 0.1)
+    assert np.isinf(compiled[1]).all()
+    assert np.isfinite(compiled).sum() > k * 9 // 2
+    assert compiled.dtype == reference.dtype
+    np.testing.assert_array_equal(compiled, reference)
