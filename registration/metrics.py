@@ -53,13 +53,19 @@ def rotation_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmet
 
 
 def axis_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry | None = None) -> float:
-    """Angle between where the two poses point the part's symmetry axis (model z by default)."""
+    """Angle between where the two poses point the part's symmetry axis (model z by default).
+
+    Written with few numpy calls (the search compares many pairs): the numbers are those of
+    ``np.linalg.norm`` (the square root of a vector's dot product with itself) and ``np.cross``.
+    """
     axis = np.array([0.0, 0.0, 1.0]) if symmetry is None else np.asarray(symmetry.axis, float)
-    axis = axis / np.linalg.norm(axis)
+    axis = axis / math.sqrt(axis.dot(axis))
     a, b = np.asarray(estimate)[:3, :3] @ axis, np.asarray(truth)[:3, :3] @ axis
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)  # stored poses are rounded
+    a, b = a / math.sqrt(a.dot(a)), b / math.sqrt(b.dot(b))  # stored poses are rounded
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    cross = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     # atan2 of sine and cosine keeps its precision near 0 and 180 degrees, where acos loses it
-    angle = math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
+    angle = math.degrees(math.atan2(math.sqrt(cross.dot(cross)), float(a.dot(b))))
     if symmetry is not None and symmetry.dihedral:  # upside down is the same part
         angle = min(angle, 180.0 - angle)
     return angle

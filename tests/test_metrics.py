@@ -360,3 +360,15 @@ def test_match_of_a_far_instance():
 
 def test_match_of_a_scene_without_instances_is_none():
     assert match_pick(pose(), pose(), {"topmost": None, "instances": []}, STICK, ROUND_Z) is None
+
+
+def test_axis_error_is_the_angle_numpy_gives_to_the_bit():
+    """axis_error_deg is written with few numpy calls; its numbers are those of norm and cross."""
+    rng = np.random.default_rng(3)
+    estimates = Rotation.random(300, random_state=4).as_matrix()
+    truths = (Rotation.from_matrix(estimates) * Rotation.from_rotvec(rng.normal(0, 0.05, (300, 3)))).as_matrix()
+    for r, t in zip(estimates, truths):
+        a, b = r @ [0.0, 0.0, 1.0], t @ [0.0, 0.0, 1.0]
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+        expected = math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
+        assert axis_error_deg(r, t) == expected
