@@ -15,7 +15,7 @@
    database) against the number of templates: the plate's templates (no symmetry, 79 x
    79 px) taken 1 000, 5 000 and 20 000 at a time, and 50 000 by repeating them, on the
    search windows of its pile scenes; the compiled exhaustive search (`coarse_search`),
-   the same with its scores computed by numpy as before (`numpy_placement_error`), and
+   the same with its scores computed by numpy as before (`registration.rough.numpy_placement_error`), and
    the view tree's descent (`tree_search`), with how often the descent misses the
    template the exhaustive search ranks first. A table, and a plot
    (benchmarks/results/locate_speed.png).
@@ -146,31 +146,12 @@ def measure_baseline(checkout: Path, names: list[str], count: int, repeats: int)
 
 
 # -- 2. the coarse search against the number of templates --------------------------------------------------------------
-def numpy_placement_error(stack, patches, valid, candidate, min_coverage, robust_mm=None, min_iou=0.0):
-    """`placement_error` as binpick computed it before its scores were compiled: numpy over (K, S) arrays."""
-    from registration.rough import masked_ncc, truncated_depth_error
-
-    if robust_mm is not None and patches.ndim == 3:
-        rms = truncated_depth_error(stack, patches, valid, robust_mm)
-    else:
-        _, _, rms = masked_ncc(stack, patches, valid)
-    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
-    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
-    n_s = patches.shape[-2]
-    overlap, shared = counts[:, :n_s], counts[:, n_s:]
-    union = overlap + candidate.sum(axis=-1) - shared
-    iou = shared / np.maximum(union, 1.0)
-    coverage = overlap / np.maximum(stack.area[:, None], 1)
-    ok = (coverage >= min_coverage) & (iou > min_iou)
-    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
-
-
 @contextmanager
 def scores_by_numpy():
     from registration import rough
 
     compiled = rough.placement_error
-    rough.placement_error = numpy_placement_error
+    rough.placement_error = rough.numpy_placement_error
     try:
         yield
     finally:

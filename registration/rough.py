@@ -668,13 +668,18 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
         error = placement_error(stack, values, valid, candidate, config.min_coverage, min_iou=config.min_iou)
         best[block] = np.argmin(error, axis=1)
         best_error[block] = error[np.arange(len(error)), best[block]]
-    order = np.argsort(best_error)
-    order = order[np.isfinite(best_error[order])]
-    if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
-        _, first = np.unique(index.view[order], return_index=True)
-        order = order[np.sort(first)]
-    ranked = order[:config.refine_count].astype(int)
+    ranked = best_templates(best_error, index.view, config.refine_count)
     return ranked, grid[best[ranked]] * f
+
+
+def best_templates(errors: np.ndarray, view: np.ndarray | None, count: int) -> np.ndarray:
+    """The `count` templates of least (finite) error, best first, one per view (`view_ids`)."""
+    order = np.argsort(errors)
+    order = order[np.isfinite(errors[order])]
+    if view is not None:  # the same view twice (a round part seen along its axis) wastes a place
+        _, first = np.unique(view[order], return_index=True)
+        order = order[np.sort(first)]
+    return order[:count].astype(int)
 
 
 def tree_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, int],
@@ -721,12 +726,7 @@ def tree_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, in
             break
         nodes, owner = tree.children(nodes[opened])
         best, at = local_best(index, nodes, at[opened][owner], patches, steps, config)
-    order = np.argsort(leaf_error, kind="stable")
-    order = order[np.isfinite(leaf_error[order])]
-    if index.view is not None:  # the same view twice (a round part seen along its axis) wastes a place
-        _, first = np.unique(index.view[order], return_index=True)
-        order = order[np.sort(first)]
-    ranked = order[:config.refine_count].astype(int)
+    ranked = best_templates(leaf_error, index.view, config.refine_count)
     return ranked, grid[leaf_at[ranked]] * f
 
 
@@ -1052,6 +1052,28 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     return combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, candidate_px,
                           stack.area.astype(np.float32), np.float32(min_coverage), float(min_iou),
                           float(MIN_OVERLAP_PX), np.float32(MIN_VARIANCE))
+
+
+def numpy_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
+                          min_coverage: float, robust_mm: float | None = None, min_iou: float = 0.0) -> np.ndarray:
+    """`placement_error` written with numpy alone, as binpick computed it before its pass was compiled.
+
+    The reference the compiled pass is tested against (it must give these numbers to the
+    bit) and timed against (benchmarks/locate_speed.py).
+    """
+    if robust_mm is not None and patches.ndim == 3:
+        rms = truncated_depth_error(stack, patches, valid, robust_mm)
+    else:
+        _, _, rms = masked_ncc(stack, patches, valid)
+    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
+    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
+    n_s = patches.shape[-2]
+    overlap, shared = counts[:, :n_s], counts[:, n_s:]
+    union = overlap + candidate.sum(axis=-1) - shared
+    iou = shared / np.maximum(union, 1.0)
+    coverage = overlap / np.maximum(stack.area[:, None], 1)
+    ok = (coverage >= min_coverage) & (iou > min_iou)
+    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
 
 
 def masked_sums(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray):

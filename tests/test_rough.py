@@ -14,9 +14,10 @@ from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.rough import (RoughConfig, inner_masks, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
-                                fine_search, masked_ncc, placement_error, placement_hypothesis, pool, rough_poses,
-                                shifted_patches, template_pose, tree_search, truncated_depth_error)
+from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
+                                fine_search, inner_masks, masked_ncc, numpy_placement_error, placement_error,
+                                placement_hypothesis, pool, rough_poses, shifted_patches, template_pose, tree_search,
+                                truncated_depth_error)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
@@ -436,20 +437,6 @@ def test_robust_placement_error_prefers_the_template_that_fits_the_candidate():
 
 
 # -- the compiled pass of placement_error -----------------------------------------------------------------------------
-def _placement_error_in_numpy(stack, patches, valid, candidate, min_coverage, min_iou):
-    """placement_error as it was written with numpy before its pass was compiled: the reference."""
-    _, _, rms = masked_ncc(stack, patches, valid)
-    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
-    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
-    n_s = patches.shape[-2]
-    overlap, shared = counts[:, :n_s], counts[:, n_s:]
-    union = overlap + candidate.sum(axis=-1) - shared
-    iou = shared / np.maximum(union, 1.0)
-    coverage = overlap / np.maximum(stack.area[:, None], 1)
-    ok = (coverage >= min_coverage) & (iou > min_iou)
-    return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
-
-
 @pytest.mark.parametrize("own_placements", [False, True])
 def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
     """The rankings of the coarse search must not move: every number as numpy computed it, infinities included."""
@@ -468,7 +455,7 @@ def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
     if own_placements:
         patches, valid, candidate = (np.broadcast_to(x, (k, s, p)).copy() for x in (patches, valid, candidate))
     compiled = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
-    reference = _placement_error_in_numpy(stack, patches, valid, candidate, 0.4, 0.25)
+    reference = numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
     assert compiled.dtype == reference.dtype and compiled.shape == (k, s)
     assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
     assert np.isfinite(compiled).sum() > k * s // 4   # most placements are scored
