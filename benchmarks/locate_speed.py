@@ -299,7 +299,7 @@ def throughput_section(count: int) -> str:
     paths = [scene.path for scene in scene_set("thesis", count, 5000)]
     runs = [batch_throughput(paths, database.source, workers) for workers in (1, 2)]
     lines = [f"{count} bolt scans (the `thesis` set) through `locate_batch`, each worker process pinned to one thread "
-             "(benchmarks/throughput.py has the full comparison); 'running': from the first line written to the last.",
+             "(benchmarks/throughput.py has the full comparison); 'running': from the first line written to the last.\n",
              "| workers | scans/s | ms per scan | first line s | scans/s running | load before, after |",
              "|---|---|---|---|---|---|"]
     for r in runs:
