@@ -19,19 +19,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 from scipy.spatial import cKDTree
 
 from scanner.parts import Symmetry
 
 # Equivalent rotations taken for a continuous symmetry (one every 360/n degrees).
 CONTINUOUS_SAMPLES = 360
-
-
-def _angle_deg(rotation: np.ndarray) -> float:
-    """Angle of a rotation matrix, robust to the rounding of stored poses (it is made orthonormal first)."""
-    from scipy.spatial.transform import Rotation
-
-    return math.degrees(Rotation.from_matrix(rotation).magnitude())
 
 
 def symmetry_rotations(symmetry: Symmetry | None) -> np.ndarray:
@@ -49,7 +43,9 @@ def rotation_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmet
     r_est, r_true = np.asarray(estimate)[:3, :3], np.asarray(truth)[:3, :3]
     if symmetry is not None and symmetry.continuous:
         return axis_error_deg(r_est, r_true, symmetry)
-    return min(_angle_deg(r_est.T @ r_true @ s) for s in symmetry_rotations(symmetry))
+    # every symmetry at once (one scipy call, the same numbers as one by one)
+    turns = Rotation.from_matrix(r_est.T @ r_true @ symmetry_rotations(symmetry))
+    return float(np.degrees(turns.magnitude()).min())
 
 
 def axis_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry | None = None) -> float:

@@ -372,3 +372,14 @@ def test_axis_error_is_the_angle_numpy_gives_to_the_bit():
         a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
         expected = math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(np.dot(a, b))))
         assert axis_error_deg(r, t) == expected
+
+
+def test_rotation_error_over_a_group_is_the_least_of_each_turn_to_the_bit():
+    """rotation_error_deg turns by every symmetry at once; the angle is the least of them taken one by one."""
+    symmetry = Symmetry(axis=(0.0, 0.0, 1.0), order=6, flip_axis=(0.0, 1.0, 0.0))
+    estimates = Rotation.random(200, random_state=5).as_matrix()
+    truths = Rotation.random(200, random_state=6).as_matrix()
+    for r, t in zip(estimates, truths):
+        one_by_one = min(math.degrees(Rotation.from_matrix(r.T @ t @ s).magnitude())
+                         for s in symmetry.rotations(360))
+        assert rotation_error_deg(r, t, symmetry) == one_by_one
