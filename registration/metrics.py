@@ -15,6 +15,7 @@ errors are taken to the nearest equivalent.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -26,13 +27,28 @@ from scanner.parts import Symmetry
 
 # Equivalent rotations taken for a continuous symmetry (one every 360/n degrees).
 CONTINUOUS_SAMPLES = 360
+IDENTITY_GROUP = np.eye(3)[None]
+IDENTITY_GROUP.setflags(write=False)
 
 
 def symmetry_rotations(symmetry: Symmetry | None) -> np.ndarray:
-    """The rotations S of the symmetry group (sampled every degree if continuous), (n, 3, 3)."""
+    """The rotations S of the symmetry group (sampled every degree if continuous), (n, 3, 3), read-only.
+
+    Made once per symmetry: the search measures many pairs of rotations up to it.
+    """
     if symmetry is None:
-        return np.eye(3)[None]
-    return symmetry.rotations(CONTINUOUS_SAMPLES)
+        return IDENTITY_GROUP
+    flip = None if symmetry.flip_axis is None else tuple(float(a) for a in symmetry.flip_axis)
+    return _group(tuple(float(a) for a in symmetry.axis), int(symmetry.order), flip)
+
+
+@functools.lru_cache(maxsize=32)
+def _group(axis: tuple, order: int, flip: tuple | None) -> np.ndarray:
+    symmetry = Symmetry(axis=np.array(axis), order=order)
+    symmetry.flip_axis = None if flip is None else np.array(flip)  # as it was: not normalized a second time
+    group = symmetry.rotations(CONTINUOUS_SAMPLES)
+    group.setflags(write=False)
+    return group
 
 
 def rotation_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry | None = None) -> float:

@@ -383,3 +383,12 @@ def test_rotation_error_over_a_group_is_the_least_of_each_turn_to_the_bit():
         one_by_one = min(math.degrees(Rotation.from_matrix(r.T @ t @ s).magnitude())
                          for s in symmetry.rotations(360))
         assert rotation_error_deg(r, t, symmetry) == one_by_one
+
+
+def test_symmetry_groups_are_made_once_and_are_the_symmetrys_own():
+    from registration.metrics import symmetry_rotations
+
+    symmetry = Symmetry(axis=np.array([0.0, 0.6, 0.8]), order=6, flip_axis=np.array([1.0, 0.0, 0.0]))
+    group = symmetry_rotations(symmetry)
+    np.testing.assert_array_equal(group, symmetry.rotations(360))
+    assert symmetry_rotations(symmetry) is group and not group.flags.writeable
