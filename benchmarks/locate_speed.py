@@ -160,7 +160,7 @@ def scores_by_numpy():
 
 def search_windows(locator, scans) -> list[tuple]:
     """The first search window (and reach) of each scan, as `rough_poses` cuts them."""
-    from registration.rough import SearchWindow
+    from registration.rough import SearchWindow, search_reach
     from registration.segment import segment_topmost
 
     config, f = locator.config.rough, locator.index.factor
@@ -172,8 +172,7 @@ def search_windows(locator, scans) -> list[tuple]:
         if candidate is None:
             continue
         calibration = state.calibration
-        reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
-                 int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+        reach = search_reach(config, calibration, f)
         valid = np.isfinite(state.heights) & ~state.exclude
         windows.append((SearchWindow.around(state.heights, valid, candidate.mask,
                                             locator.database.template_shape, reach), reach))

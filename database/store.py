@@ -44,7 +44,7 @@ from scanner.calibration import Calibration, CalibrationError
 from scanner.files import atomic_output
 from scanner.parts import Symmetry
 
-from .tree import ViewTree
+from .tree import ViewTree, build_view_tree, view_features
 
 FORMAT_VERSION = 2
 TEMPLATE_ARRAYS = ("boxes", "areas", "bits", "heights")
@@ -388,8 +388,6 @@ class TemplateDatabase:
     def view_tree(self) -> ViewTree:
         """The tree of the templates' views: the stored one, else built now (once) and kept."""
         if self.tree is None:
-            from .tree import build_view_tree, view_features
-
             self.tree = build_view_tree(view_features(self.templates))
         return self.tree
 

@@ -13,17 +13,16 @@ counts too. The masked sums behind NCC give the depth error as well.
 
 The search is coarse to fine, and only where the candidate can be:
 
-1. `tree_search`: templates pooled by `coarse_factor`, at shifts that keep their
-   centre within `search_mm` of the candidate's centre, found by descending the
-   database's tree of views (`database.tree`, after Ulrich, Wiedemann & Steger 2012):
-   the nodes of its first wide level, each shown by one template, are scored at every
-   other shift; the best branches, and those close to the best, are opened, their
-   children scored around their parent's best shift, and so on down to the templates.
-   Its cost grows with the depth of the tree, the log of the number of templates.
-   `coarse_search` scores every template at every shift instead (``search="exhaustive"``),
-   in a few matrix products over a block of templates and every shift at once; the
-   blocks are as large as a share of the machine's memory allows, and give the same
-   answer whatever their size (`exact_product`);
+1. `coarse_search`: every template, pooled by `coarse_factor`, at every shift that
+   keeps its centre within `search_mm` of the candidate's centre, in a few matrix
+   products over a block of templates and every shift at once; the blocks are as
+   large as a share of the machine's memory allows, and give the same answer
+   whatever their size (`exact_product`). Or, as an option (``search="tree"``, not the
+   default: see `RoughConfig`), `tree_search` descends the database's tree of views
+   (`database.tree`, after Ulrich, Wiedemann & Steger 2012): the nodes of its first wide
+   level, each shown by one template, at every other shift; the best branches, and those
+   close to the best, opened, their children scored around their parent's best shift,
+   and so on down to the templates, at a cost that grows with the log of their number;
 2. `fine_search`: the best `refine_count` templates at full resolution around their
    coarse placement, each residual truncated at `robust_mm` (`truncated_depth_error`),
    with a sub-pixel peak;
@@ -499,21 +498,25 @@ class SearchTree:
         order, start = tree.children()
         k = tree.templates
         shown = tree.shown_by(np.arange(len(tree)))
-        searcher = cls(k, order, start, shown, order[start[0]:start[1]], coarse)
-        first = searcher.first
+        first = order[start[0]:start[1]]
         while len(first) < start_nodes and np.any(first >= k):
             inner = first >= k
-            first = np.concatenate([first[~inner], searcher.children(first[inner])[0]])
+            first = np.concatenate([first[~inner], children_of(order, start, first[inner])[0]])
         first = np.sort(first)
         return cls(k, order, start, shown, first, coarse.subset(shown[first]))
 
     def children(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The children of inner `nodes`, and for each the position of its parent in `nodes`."""
-        low, high = self.start[nodes + 1], self.start[nodes + 2]
-        counts = high - low
-        owner = np.repeat(np.arange(len(nodes)), counts)
-        within = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        return self.order[np.repeat(low, counts) + within], owner
+        return children_of(self.order, self.start, nodes)
+
+
+def children_of(order: np.ndarray, start: np.ndarray, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The children of `nodes` in a tree's CSR arrays (`ViewTree.children`), and for each its parent's position."""
+    low, high = start[nodes + 1], start[nodes + 2]
+    counts = high - low
+    owner = np.repeat(np.arange(len(nodes)), counts)
+    within = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    return order[np.repeat(low, counts) + within], owner
 
 
 def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: int) -> TemplateStack:
@@ -632,8 +635,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
         At most `config.top_k`.
     """
     db, f = index.database, index.factor
-    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
-             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    reach = search_reach(config, calibration, f)
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
     search = tree_search if config.search == "tree" and index.tree is not None else coarse_search
     ranked, corners = search(index, window, reach, config)
@@ -641,6 +643,19 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
                              config.robust_mm, config.min_iou, index.pixels)
     chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
+
+
+def search_reach(config: RoughConfig, calibration: Calibration, factor: int) -> tuple[int, int]:
+    """How far (rows, columns of full-resolution pixels, a whole number of coarse steps) a template's centre may
+    lie from the candidate's: `RoughConfig.search_mm`."""
+    return (int(math.ceil(config.search_mm / calibration.y_pitch_mm / factor)) * factor,
+            int(math.ceil(config.search_mm / calibration.x_pitch_mm / factor)) * factor)
+
+
+def coarse_grid(reach: tuple[int, int], factor: int) -> tuple[tuple[int, int], np.ndarray]:
+    """The coarse search's shifts within `reach`: the grid's (rows, columns) and every (row, column) step, row-major."""
+    steps = (2 * reach[0] // factor + 1, 2 * reach[1] // factor + 1)
+    return steps, np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
 
 
 def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, int],
@@ -655,8 +670,7 @@ def coarse_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, 
         Each one's best placement: its top-left in full-resolution window pixels.
     """
     f = index.factor
-    steps = (2 * reach[0] // f + 1, 2 * reach[1] // f + 1)
-    grid = np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
+    steps, grid = coarse_grid(reach, f)
     values, valid, candidate = window.patches(index.coarse_shape, grid, f)
     k = len(index.coarse)
     best = np.zeros(k, np.int64)
@@ -702,8 +716,7 @@ def tree_search(index: TemplateIndex, window: SearchWindow, reach: tuple[int, in
         Each one's best placement: its top-left in full-resolution window pixels.
     """
     f, tree = index.factor, index.tree
-    steps = (2 * reach[0] // f + 1, 2 * reach[1] // f + 1)
-    grid = np.array([(i, j) for i in range(steps[0]) for j in range(steps[1])])
+    steps, grid = coarse_grid(reach, f)
     patches = window.patches(index.coarse_shape, grid, f)
     centre = np.array(steps) // 2
     stride = max(1, config.tree_start_stride)
@@ -1182,4 +1195,4 @@ def _parabola_offset(values: np.ndarray, r: int, c: int, axis: int) -> float:
 
 __all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_search",
            "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses",
-           "shifted_patches", "template_pose", "tree_search"]
+           "search_reach", "shifted_patches", "template_pose", "tree_search"]

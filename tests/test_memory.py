@@ -17,7 +17,7 @@ from database.store import DatabaseError
 from registration.cli import main
 from registration.locate import LocateConfig, Locator
 from registration.rough import (INNER_BLOCK_SHARE, OUTLINE_BLOCK_SHARE, SearchWindow, TemplateIndex, TemplateStack,
-                                coarse_search, pool)
+                                coarse_search, pool, search_reach)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.parts import Symmetry
@@ -162,8 +162,7 @@ def _bolt_window(bolt, database, rotation, config):
     valid = np.isfinite(heights)
     candidate = (scene.virtual.hit_id == 0) & scene.virtual.measured & valid
     f = config.coarse_factor
-    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
-             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    reach = search_reach(config, calibration, f)
     return SearchWindow.around(heights, valid, candidate, database.template_shape, reach), reach
 
 

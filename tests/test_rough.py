@@ -17,7 +17,7 @@ from registration.metrics import axis_error_deg, rotation_error_deg, translation
 from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
                                 fine_search, inner_masks, masked_ncc, numpy_placement_error, placement_error,
                                 placement_hypothesis, pool, rough_poses, shifted_patches, template_pose, tree_search,
-                                truncated_depth_error)
+                                search_reach, truncated_depth_error)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
@@ -337,8 +337,7 @@ def test_coarse_search_ranks_the_right_template(bolt, database, index):
     _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
     config = LocateConfig.for_database(database).rough
     f = index.factor
-    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
-             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    reach = search_reach(config, calibration, f)
     window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
     ranked, corners = coarse_search(index, window, reach, config)
     assert len(ranked) == len(corners) <= config.refine_count
@@ -358,8 +357,7 @@ def test_tree_search_descends_to_the_right_template(bolt, database, x_deg, z_deg
     k = _grid_rotation(database, x_deg, z_deg)
     _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
     f = index.factor
-    reach = (int(math.ceil(config.search_mm / calibration.y_pitch_mm / f)) * f,
-             int(math.ceil(config.search_mm / calibration.x_pitch_mm / f)) * f)
+    reach = search_reach(config, calibration, f)
     window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
     ranked, corners = tree_search(index, window, reach, config)
     exhaustive, exhaustive_corners = coarse_search(index, window, reach, config)
