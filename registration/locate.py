@@ -54,6 +54,14 @@ class LocateConfig:
         The stages' settings.
     max_candidates : int
         Parts examined per scan, from the top down.
+    retry_refine_count : int
+        A candidate's next grouping (`Candidate.groupings`), tried because the one before
+        failed, has this many templates re-scored at full resolution
+        (`RoughConfig.refine_count` for the first): a U-channel open side up ranks its
+        true views some 20-50th at the coarse level, behind views of a flat side that fit
+        its web alone. A pose found so is a pick only where the scan agrees with it surely
+        (`VerifyConfig.sure_confidence`): searched wider, a grouping of pieces of several
+        brackets fitted one of them 35-64 mm off with confidence 0.80-0.94 (development seeds).
     max_picks : int
         Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
         does not end the search: a free part further down comes first if there is one.
@@ -97,6 +105,7 @@ class LocateConfig:
     refine: RefineConfig
     verify: VerifyConfig
     max_candidates: int = 6
+    retry_refine_count: int = 64
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
@@ -205,6 +214,27 @@ def turnovers(mesh, symmetry) -> np.ndarray | None:
     return np.array(found) if found else None
 
 
+def extent_centre(mesh) -> np.ndarray:
+    """The middle of the part's extent along its principal axes of inertia, in the model frame (3,).
+
+    A half turn about an axis through it leaves the part's outline where it was (a
+    U-channel on its side opening left, or right), where one through the centre of mass
+    would move it by the offset between the two.
+    """
+    vertices = np.asarray(mesh.vertices, float)
+    axes = np.asarray(mesh.principal_inertia_vectors, float)
+    along = vertices @ axes.T
+    return ((along.min(axis=0) + along.max(axis=0)) / 2) @ axes
+
+
+def turned_about(pose: np.ndarray, turn: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """`pose` turned by `turn` (a rotation in the model frame) about the model point `centre`."""
+    turned = pose.copy()
+    turned[:3, :3] = pose[:3, :3] @ turn
+    turned[:3, 3] = pose[:3, 3] + pose[:3, :3] @ (centre - turn @ centre)
+    return turned
+
+
 def thinnest_extent_mm(mesh) -> float:
     """The smallest side of the part's oriented bounding box: how far it stands up from what it lies on, at least."""
     return float(np.min(mesh.bounding_box_oriented.primitive.extents))
@@ -251,6 +281,7 @@ class Locator:
         # a part sampled as round shows its ends apart from any side (a bolt's head, a bushing's flange)
         self.turnovers = turnovers(mesh, database.mesh_symmetry) \
             if self.config.check_ambiguity and not database.symmetry.continuous else None
+        self.turn_centre = extent_centre(mesh)
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
         # a flat face up leaves the turn about the vertical to its outline, within the sampling's half step
         # (not for a part sampled as round: its turn about its axis is `best_spin`'s)
@@ -272,12 +303,14 @@ class Locator:
                 break
             result.candidates.append(candidate)
             estimate, accepted = None, False
-            for grouping in (candidate.mask, candidate.alternative):  # algorithm 2's grouping if the first fails
-                if grouping is None or accepted:
-                    continue
-                found, found_accepted, found_score = self.search(state, candidate, grouping, timer)
+            for retry, grouping in enumerate(candidate.groupings):  # the next grouping only if the one before fails
+                if accepted:
+                    break
+                found, found_accepted, found_score = self.search(state, candidate, grouping, timer, bool(retry))
+                # a grouping tried again, wider, finds a pose that fits by accident more often: it must be sure
+                found_accepted = found_accepted and (not retry or found.confidence >= self.config.verify.sure_confidence)
                 if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
-                    estimate, accepted, explained, score = found, found_accepted, grouping, found_score
+                    estimate, accepted, explained, score = found, found_accepted, candidate.judged(grouping), found_score
             if accepted and self.turnovers is not None:
                 with timer("icp"):
                     estimate = self.turn_over(state, estimate, explained, score)
@@ -337,15 +370,16 @@ class Locator:
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
     def search(self, state: ScanState, candidate: Candidate, grouping: np.ndarray,
-               timer: "StageTimer") -> tuple[PoseEstimate | None, bool, float]:
-        """Rough poses of `grouping`, refined and verified (`refine_and_verify`).
+               timer: "StageTimer", retry: bool = False) -> tuple[PoseEstimate | None, bool, float]:
+        """Rough poses of `grouping`, refined and verified (`refine_and_verify`); wider on a `retry`
+        (`LocateConfig.retry_refine_count`).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely
         (`VerifyConfig.sure_confidence`), and the better of the two kept.
         """
         with timer("ncc"):
-            hypotheses = self.rough(state, grouping)
+            hypotheses = self.rough(state, grouping, wider=retry)
         with timer("icp"):
             found = self.refine_and_verify(state, candidate, hypotheses, grouping)
         estimate, accepted, _ = found
@@ -360,10 +394,13 @@ class Locator:
             return other
         return found
 
-    def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False) -> list[Hypothesis]:
-        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search if asked)."""
+    def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False,
+              wider: bool = False) -> list[Hypothesis]:
+        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked)."""
         searchable = np.isfinite(state.heights) & ~state.exclude
         config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
+        if wider:
+            config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))
         return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, config,
                            distance=self.rotation_distance)
 
@@ -374,7 +411,7 @@ class Locator:
         Best is accepted first, then the highest `explanation_score`, then the least ICP
         residual. Returns the best estimate, whether it is accepted, and its score.
         """
-        grouping = candidate.mask if grouping is None else grouping
+        judged = candidate.judged(candidate.mask if grouping is None else grouping)
         best, best_key = None, None
         for hypothesis in hypotheses:
             points = self.source_points(state, hypothesis.pose)
@@ -386,7 +423,7 @@ class Locator:
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
                                     verdict.footprint)
-            key = (verdict.accepted, explanation_score(verdict, grouping), -refined.rmse_mm)
+            key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
@@ -450,37 +487,66 @@ class Locator:
         The scanner sees a part from above only, and NCC ranks views by their top: a plate
         upside down, or a U-channel on its side opening left or right, shows nearly or
         exactly the same top. Each half turn about a principal axis of the part that is
-        not one of its symmetries is refined and verified like a hypothesis, and judged as
-        hypotheses are (`explanation_score`; the pick's own is `score`): one better by `ambiguity_margin`
-        replaces the pick; one as good (within the margin) that moves the part by more
-        than `ambiguity_mm` (least over its symmetries, at the farthest vertex) makes the
-        pick ambiguous.
+        not one of its symmetries, about the middle of the part's extent (`extent_centre`:
+        the outline stays where it is) and seated on the scan (`seated`), is refined and verified like a hypothesis, and
+        judged as hypotheses are (`explanation_score`). So is the pick itself, refined once
+        more (`settle`), so that a turnover is not preferred for its second refinement
+        alone; the pick's score is the better of `score` and that. A turnover better by
+        `ambiguity_margin` replaces the pick; one as good (within the margin) that moves the
+        part by more than `ambiguity_mm` (least over its symmetries, at the farthest vertex)
+        makes the pick ambiguous.
         """
         margin = self.config.ambiguity_margin
         best, best_score = estimate, score
+        # the pick refined once more, as each turned-over pose is: judged as they are, or a turnover that only
+        # had a second refinement would seem to explain the scan better than the pick it came from
+        settled = self.settle(state, estimate.pose, grouping)
+        if settled is not None and settled[0] > score:
+            best_score, best = settled[0], self.replaced(estimate, *settled[1:])
         rivals = []
         for turn in self.turnovers:
-            start = estimate.pose.copy()
-            start[:3, :3] = estimate.pose[:3, :3] @ turn
-            points = self.source_points(state, start)
-            if len(points) < MIN_SOURCE_POINTS:
+            found = self.settle(state, self.seated(state, turned_about(estimate.pose, turn, self.turn_centre)), grouping)
+            if found is None:
                 continue
-            refined = self.refine(state, points, start)
-            verdict = self.verdict(state, refined.pose)
-            if not verdict.accepted:
-                continue
-            value = explanation_score(verdict, grouping)
-            rivals.append((value, refined, verdict))
-            if value > best_score + margin:
-                best = replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
-                               confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
-                               unobserved_dof=refined.unobserved, footprint=verdict.footprint)
-                best_score = value
+            rivals.append(found)
+            if found[0] > best_score + margin:
+                best, best_score = self.replaced(estimate, *found[1:]), found[0]
         best.ambiguous = any(
             abs(value - best_score) <= margin
             and mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
-            for value, refined, _ in rivals)
+            for value, refined, _ in rivals + ([] if settled is None else [settled]))
         return best
+
+    def seated(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
+        """`pose` moved up or down by the median height difference between the scan and the posed model, where
+        both are seen: as a template is placed (`rough.placement_hypothesis`), so that ICP starts within its
+        reach of a part turned over about a point off its middle height."""
+        model = self.model.heights(pose, state.calibration)
+        seen = np.isfinite(model) & np.isfinite(state.heights) & ~state.exclude
+        if not seen.any():
+            return pose
+        seated = pose.copy()
+        seated[2, 3] += float(np.median(state.heights[seen] - model[seen]))
+        return seated
+
+    def settle(self, state: ScanState, pose: np.ndarray, grouping: np.ndarray):
+        """`pose` refined and verified: (its `explanation_score`, the refinement, the verdict), or None if the
+        scan refutes it or shows too little of it."""
+        points = self.source_points(state, pose)
+        if len(points) < MIN_SOURCE_POINTS:
+            return None
+        refined = self.refine(state, points, pose)
+        verdict = self.verdict(state, refined.pose)
+        if not verdict.accepted:
+            return None
+        return explanation_score(verdict, grouping), refined, verdict
+
+    @staticmethod
+    def replaced(estimate: PoseEstimate, refined, verdict) -> PoseEstimate:
+        """`estimate` with the pose of another refinement and its verdict."""
+        return replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
+                       confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
+                       unobserved_dof=refined.unobserved, footprint=verdict.footprint)
 
     def verdict(self, state: ScanState, pose: np.ndarray):
         """The depth check of `pose` in this scan."""

@@ -131,6 +131,10 @@ class Candidate:
         label of a part's size and algorithm 2 would join more fragments to it, that
         larger grouping; where algorithm 2 joined fragments, its master label alone
         (the join may have taken in a neighbour's fragment).
+    regrouped : (H, W) bool ndarray or None
+        The grouping with the thin faces above it that its own depth edges ate
+        (`regroup`): a U-channel's two walls beside its web, a bracket's leg standing up
+        from the leg that lies flat. None where edges ate nothing above the grouping.
     """
 
     mask: np.ndarray
@@ -138,6 +142,18 @@ class Candidate:
     top_mm: float
     window: tuple[slice, slice]
     alternative: np.ndarray | None = None
+    regrouped: np.ndarray | None = None
+
+    @property
+    def groupings(self) -> tuple[np.ndarray, ...]:
+        """The groupings to try, in order, each only if the one before failed."""
+        return tuple(g for g in (self.mask, self.alternative, self.regrouped) if g is not None)
+
+    def judged(self, grouping: np.ndarray) -> np.ndarray:
+        """The pixels a pose found from `grouping` must explain: it, and the thin faces its edges ate
+        (`regrouped`), which a bracket's leg turned down into the pile leaves unexplained where the scan shows
+        it standing up."""
+        return grouping if self.regrouped is None else grouping | self.regrouped
 
     @property
     def area_px(self) -> int:
@@ -361,6 +377,46 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     return joined
 
 
+def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_label_px: int) -> np.ndarray | None:
+    """`chosen` with the faces above it that depth edges ate, where there are any.
+
+    Edges are dilated before labelling, so a face narrower than a few pixels (the top of
+    a 2 mm wall: 4 pixels at 0.5 mm) is eaten whole and belongs to no label, or only to
+    a fragment too small to count. Such pixels, higher than the grouping's median
+    height and connected to it through each other, are the part's own faces that its
+    edges cut off: a U-channel lying open side up shows its web as a label and its
+    walls as edges only. What lies lower (the floor round the part, a part beneath)
+    stays out.
+
+    Parameters
+    ----------
+    chosen : (H, W) bool ndarray
+        The grouping the algorithms made.
+    labels : (H, W) int ndarray
+        The labels it was made of (0: edges).
+    heights : (H, W) ndarray
+        Heights in mm, NaN where there is nothing to group.
+    min_label_px : int
+        Labels smaller than this count as eaten too.
+
+    Returns
+    -------
+    (H, W) bool ndarray or None
+        The grown grouping, or None where it would add fewer than `min_label_px` pixels.
+    """
+    if not chosen.any():
+        return None
+    areas = np.bincount(labels.ravel())
+    labelled = (areas[labels] >= min_label_px) & (labels > 0)
+    level = float(np.nanmedian(heights[chosen]))
+    with np.errstate(invalid="ignore"):
+        eaten = np.isfinite(heights) & ~labelled & (heights > level)
+    pieces, _ = compiled.label(eaten | chosen, connectivity=8)
+    touching = np.unique(pieces[chosen])
+    grown = in_labels(pieces, touching[touching > 0]) | chosen
+    return grown if (grown & ~chosen).sum() >= min_label_px else None
+
+
 def beyond_window(labels: np.ndarray, window: tuple[slice, slice], shape: tuple[int, int]) -> np.ndarray:
     """Labels of the crop window that run on beyond it (they touch a side of the window inside the scan).
 
@@ -442,6 +498,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
     one = algorithm_one(labels, local, config)
     fine = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
+    fine_all = fine.copy()
     fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
     used = algorithm_two(fine, local, cut, calibration, config)
     joined = in_labels(fine, used) if used else None
@@ -457,9 +514,11 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     else:  # neither algorithm made a part of the top: hand on what lies there, to be judged or set aside
         at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
+    regrouped = regroup(chosen, fine_all, local, config.fragment_area_px)
     return Candidate(_in_scan(chosen, local, window, usable.shape, config), algorithm, float(top), window,
                      alternative=None if alternative is None
-                     else _in_scan(alternative, local, window, usable.shape, config))
+                     else _in_scan(alternative, local, window, usable.shape, config),
+                     regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config))
 
 
 def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:
@@ -504,4 +563,4 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
-           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "segment_topmost"]
+           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "regroup", "segment_topmost"]

@@ -23,6 +23,16 @@ def lying_pose(mesh, x, y, yaw_deg, roll_deg=0.0, tilt_deg=RESTING_TILT_DEG, flo
     return pose
 
 
+def lying_flat(mesh, x: float = 50.0, y: float = 50.0, rotation: np.ndarray | None = None,
+               floor: float = FLOOR_MM) -> np.ndarray:
+    """A part turned by `rotation` (default: as modelled), its lowest vertex on the floor at (x, y)."""
+    pose = np.eye(4)
+    pose[:3, :3] = np.eye(3) if rotation is None else rotation
+    lowest = (np.asarray(mesh.vertices) @ pose[:3, :3].T)[:, 2].min()
+    pose[:3, 3] = (x, y, floor - lowest)
+    return pose
+
+
 def resting_on(mesh, lower: np.ndarray, upper: np.ndarray, clearance_mm: float = 0.05) -> np.ndarray:
     """`upper` lifted until it clears the part at `lower`: it lies on it."""
     import trimesh

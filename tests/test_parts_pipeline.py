@@ -16,6 +16,8 @@ from scanner.pile import Bin
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 from scanner.zoo import zoo_part
 
+from poses import lying_flat
+
 FLOOR_MM = 10.0
 RIGHT_MSSD_MM = 1.0
 # ...within 1 mm at every vertex, except where the suite's coarse database leaves ICP a 7.5 deg start: the
@@ -28,14 +30,6 @@ STEP_DEG = {"bolt": 10.0, "nut": 10.0, "dowel": 10.0, "bushing": 10.0, "washer":
             "channel": 15.0, "bracket": 15.0, "plate": 15.0}
 
 
-def lying_flat(part, x=50.0, y=50.0, rotation=None) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3] = np.eye(3) if rotation is None else rotation
-    lowest = (part.mesh.vertices @ pose[:3, :3].T)[:, 2].min()
-    pose[:3, 3] = (x, y, FLOOR_MM - lowest)
-    return pose
-
-
 @pytest.fixture(scope="module")
 def bracket():
     return zoo_part("bracket")
@@ -44,7 +38,7 @@ def bracket():
 def test_a_bracket_leg_put_pointing_down_under_it_is_refused_by_the_floor(bracket):
     # lying on its long leg, the short leg up: the scan cannot see under the long leg, where the
     # short leg would be if the bracket were turned over about the long leg's axis
-    truth = lying_flat(bracket)
+    truth = lying_flat(bracket.mesh)
     scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(1), name="bracket")
     heights, calibration = scene.scan.heights, scene.scan.calibration
     # (the standing leg's top edge lies over this footprint: let "covered" not decide, only the floor)
@@ -64,7 +58,7 @@ def test_a_bracket_leg_put_pointing_down_under_it_is_refused_by_the_floor(bracke
 
 
 def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bracket):
-    truth = lying_flat(bracket)
+    truth = lying_flat(bracket.mesh)
     scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(2), name="bracket")
     heights, calibration = scene.scan.heights, scene.scan.calibration
     model, config = PosedModel(bracket.mesh), VerifyConfig(agree_mm=0.5)
@@ -79,14 +73,9 @@ def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bra
     assert good < 0.1 and bad > good + 0.2
 
 
-# Known miss, left open in issue 9: in the first of these piles the topmost channel lies so that its pose turned
-# half over explains the scan within 0.7 % of the true one (0.993 against 1.0), and is picked; the turnover check
-# (Locator.turn_over) does not reach the true pose from it.
-KNOWN_MISSES = {"channel": "a channel picked turned half over (MSSD 19 mm), the scan agreeing 99.3 % with it"}
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n]))
-                                  if n in KNOWN_MISSES else n for n in STEP_DEG])
+# (the channel's first pile was a known miss until a turnover turned about the middle of the part's extent:
+# its topmost channel, on its side, was picked turned half over, and is now flagged ambiguous and left for another)
+@pytest.mark.parametrize("name", list(STEP_DEG))
 def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
     part = zoo_part(name)
     calibration = Calibration()
@@ -117,7 +106,7 @@ def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locato
 
     channel, locator = channel_locator
     rotation = Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix() if on_its_side else np.eye(3)
-    truth = lying_flat(channel, rotation=rotation)
+    truth = lying_flat(channel.mesh, rotation=rotation)
     scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(4), name="channel")
     state = locator.prepare(scene.scan)
     verdict = locator.verdict(state, truth)
@@ -129,16 +118,77 @@ def test_a_channel_on_its_side_is_ambiguous_on_its_back_it_is_not(channel_locato
     np.testing.assert_allclose(turned.pose, truth)   # the pick stays: nothing explains the scan better
 
 
+def test_a_pick_a_little_off_is_ambiguous_where_its_turnover_explains_the_scan_as_well(channel_locator):
+    # a channel on its side, its pick 1 mm and 3 deg off: refined again, the pose turned over (opening the other
+    # way) explains the scan as well as the pick does; judged against the pick as it came, before its own second
+    # refinement, the turnover seemed better and replaced it, unflagged (seq04-0004 of the development seeds)
+    from registration.metrics import mssd
+    from registration.pose import PoseEstimate
+
+    channel, locator = channel_locator
+    truth = lying_flat(channel.mesh, rotation=Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix())
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR), np.random.default_rng(4),
+                      name="channel")
+    state = locator.prepare(scene.scan)
+    off = truth.copy()
+    off[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix() @ truth[:3, :3]
+    off[:3, 3] += (1.0, 0.0, 0.0)
+    segment = locator.verdict(state, truth).agree
+    verdict = locator.verdict(state, off)
+    picked = locator.turn_over(state, PoseEstimate(off, off, 1.0, 1.0, 0.0, verdict.confidence, 0), segment,
+                               explanation_score(verdict, segment))
+    assert picked.ambiguous
+    assert mssd(picked.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_turnover_turns_about_the_middle_of_the_part_and_leaves_its_outline_in_place():
+    # the channel's centre of mass lies 1.5 mm off the middle of its extent, toward its web: turned over about it,
+    # a channel on its side would open the other way 3 mm beside where it lies, beyond ICP's reach on a flat top
+    from registration.locate import extent_centre, turned_about
+
+    channel = zoo_part("channel")
+    np.testing.assert_allclose(extent_centre(channel.mesh), (0.0, 0.0, 1.5), atol=1e-6)
+    pose = lying_flat(channel.mesh, rotation=Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix())
+    turn = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    model, calibration = PosedModel(channel.mesh), Calibration()
+    before = np.isfinite(model.heights(pose, calibration))
+    after = np.isfinite(model.heights(turned_about(pose, turn, extent_centre(channel.mesh)), calibration))
+    about_mass = np.isfinite(model.heights(turned_about(pose, turn, np.zeros(3)), calibration))
+    assert (before & after).sum() / (before | after).sum() > 0.97
+    assert (before & about_mass).sum() / (before | about_mass).sum() < 0.8
+
+
+@pytest.fixture(scope="module")
+def channel_database_10deg():
+    channel = zoo_part("channel")
+    return channel, build_database(channel.mesh, Calibration(), DatabaseConfig(step_deg=10.0), part_name="channel")
+
+
+def test_a_lone_channel_open_side_up_is_picked(channel_database_10deg):
+    # its walls' tops, eaten by their edges, were left out of the segment: every pose fitted to the web alone
+    # reached through the floor, and the last channel of a sequence got no pick (seq05-0007, seq07-0007 of the
+    # development seeds); the candidate regrouped with its walls is tried next
+    channel, database = channel_database_10deg
+    truth = lying_flat(channel.mesh, 42.0, 65.7, Rotation.from_euler("z", 95.6, degrees=True).as_matrix())
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR), np.random.default_rng(0),
+                      name="channel")
+    from registration.metrics import mssd
+
+    picks = Locator(database).locate(scene.scan).picks
+    assert picks and mssd(picks[0].pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
 def test_a_pick_turned_over_that_explains_the_scan_better_replaces_it(channel_locator):
     # a channel on its back, offered upside down (its walls where the scan shows its floor): turned over, it is right
     from registration.pose import PoseEstimate
 
     channel, locator = channel_locator
-    truth = lying_flat(channel)
+    truth = lying_flat(channel.mesh)
     scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(6), name="channel")
     state = locator.prepare(scene.scan)
     upside_down = truth.copy()
     upside_down[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    upside_down = locator.refine(state, locator.source_points(state, upside_down), upside_down).pose  # as ICP leaves it
     segment = locator.verdict(state, truth).agree
     offered = PoseEstimate(upside_down, upside_down, 1.0, 1.0, 0.0, 0.5, 0)
     turned = locator.turn_over(state, offered, segment,
@@ -161,7 +211,7 @@ def test_a_part_that_is_not_the_database_s_is_not_picked(shape):
     mesh = trimesh.creation.box((10.0, 20.0, 5.0)) if shape == "block" else \
         trimesh.creation.cylinder(radius=4.0, height=16.0, sections=48)
     other = Part(shape, mesh, [mesh.copy()], Symmetry())
-    scene = scan_pile(other, lying_flat(other)[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR),
+    scene = scan_pile(other, lying_flat(other.mesh)[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR),
                       np.random.default_rng(5), name=shape)
     bolt = bundled_bolt()
     database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
@@ -177,7 +227,7 @@ def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned
     from registration.metrics import rotation_error_deg
 
     plate = zoo_part("plate")
-    truth = lying_flat(plate)
+    truth = lying_flat(plate.mesh)
     scene = scan_pile(plate, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(7), name="plate")
     calibration = scene.scan.calibration
     start = truth.copy()

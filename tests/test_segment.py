@@ -18,7 +18,7 @@ from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 
-from poses import FLOOR_MM, lying_pose, resting_on
+from poses import FLOOR_MM, lying_flat, lying_pose, resting_on
 
 
 # -- reference: Matlab's bwmorph(bw, 'bridge') ---------------------------------------------------------------------
@@ -616,3 +616,39 @@ def test_a_washer_on_the_floor_is_cut_from_it_by_an_edge_its_thickness_makes():
     assert not aside[washer].any()
     candidate = segment_topmost(heights, calibration, thin, exclude=aside)
     assert candidate is not None and (candidate.mask & washer).sum() > 0.5 * washer.sum()
+
+
+def test_a_channel_open_side_up_is_regrouped_with_the_walls_its_edges_ate():
+    # the walls' tops are 2 mm (4 px) wide: the edges on both sides of each eat them whole, and the segmentation
+    # holds the web alone (seq05-0007 of the parts benchmark's development seeds: no pick, every pose of the web
+    # alone reaching through the floor); regrouped, the walls come back and the floor round the channel stays out
+    from scipy.spatial.transform import Rotation
+
+    from registration.verify import PosedModel
+    from scanner.pile import Bin
+    from scanner.zoo import zoo_part
+
+    channel = zoo_part("channel")
+    truth = lying_flat(channel.mesh, 42.0, 65.7, Rotation.from_euler("z", 95.6, degrees=True).as_matrix())
+    sensor = IVC3DConfig(camera_side=-1, triangulation_angle_deg=25.0, noise_sigma_mm=0.06)
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=Bin((50.0, 50.0), (70.0, 70.0)), sensor=sensor),
+                      np.random.default_rng(0), name="channel")
+    from registration.locate import Locator
+
+    locator = Locator(_channel_database())
+    state = locator.prepare(scene.scan)   # the floor set aside
+    heights, calibration = state.heights, state.calibration
+    top = PosedModel(channel.mesh).heights(truth, calibration)
+    walls = np.isfinite(top) & (top > top[np.isfinite(top)].max() - 0.5) & np.isfinite(heights)
+    seen = np.isfinite(top) & np.isfinite(heights)
+    candidate = segment_topmost(heights, calibration, locator.config.segment, state.exclude)
+    assert candidate.algorithm == 2 and (candidate.mask & walls).sum() < 0.2 * walls.sum()
+    assert candidate.regrouped is not None and (candidate.regrouped & walls).sum() > 0.8 * walls.sum()
+    assert (candidate.regrouped & ~seen).sum() < 0.02 * candidate.regrouped.sum()
+    assert candidate.groupings[-1] is candidate.regrouped
+
+
+def _channel_database():
+    from scanner.zoo import zoo_part
+
+    return build_database(zoo_part("channel").mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="channel")
