@@ -34,9 +34,8 @@ from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
 MIN_SOURCE_POINTS = 6
-# A turnover within this of a symmetry is that symmetry; a continuous one is sampled this often.
+# A turnover within this of a symmetry is that symmetry.
 TURNOVER_SAME_DEG = 1.0
-SYMMETRY_SAMPLES = 360
 # Vertices the ambiguity check measures a pose's difference at, at most.
 MAX_CHECK_POINTS = 500
 
@@ -205,12 +204,9 @@ def turnovers(mesh, symmetry) -> np.ndarray | None:
     """
     from scipy.spatial.transform import Rotation
 
-    group = symmetry.rotations(SYMMETRY_SAMPLES)
-    found = []
-    for axis in np.asarray(mesh.principal_inertia_vectors, dtype=float):
-        turn = Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis)).as_matrix()
-        if min(rotation_error_deg(turn, g) for g in group) > TURNOVER_SAME_DEG:
-            found.append(turn)
+    axes = np.asarray(mesh.principal_inertia_vectors, dtype=float)
+    half_turns = Rotation.from_rotvec(np.pi * axes / np.linalg.norm(axes, axis=1, keepdims=True)).as_matrix()
+    found = [turn for turn in half_turns if rotation_error_deg(turn, np.eye(3), symmetry) > TURNOVER_SAME_DEG]
     return np.array(found) if found else None
 
 
