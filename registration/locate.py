@@ -34,8 +34,11 @@ from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
 MIN_SOURCE_POINTS = 6
-# A turnover within this of a symmetry is that symmetry.
+# A turnover within this of a symmetry is that symmetry...
 TURNOVER_SAME_DEG = 1.0
+# ...and a half turn about an axis of the bounding box within this of a turnover about a principal axis is that
+# turnover: ICP turns either into the other (a plate's principal axes lie 3 degrees off its edges).
+TURNOVERS_DISTINCT_DEG = 10.0
 # Vertices the ambiguity check measures a pose's difference at, at most.
 MAX_CHECK_POINTS = 500
 
@@ -197,16 +200,27 @@ class ScanState:
 
 
 def turnovers(mesh, symmetry) -> np.ndarray | None:
-    """Half turns about the part's principal axes of inertia that are not among its symmetries, (n, 3, 3).
+    """Half turns about the part's own axes that are not among its symmetries, (n, 3, 3), each once.
 
+    The axes are the principal axes of inertia and those of the part's oriented bounding
+    box: for a box-like part they are the same; for an angle bracket the principal axes lie
+    24 degrees off its legs, and only a half turn about a leg's own axes turns the bracket
+    over onto the outline it showed (its hidden leg moved to the other edge of the leg seen).
     None where there is none: for a part round about an axis with a flip (a washer, a
     dowel pin) every half turn is a symmetry or a turn about the axis.
     """
     from scipy.spatial.transform import Rotation
 
-    axes = np.asarray(mesh.principal_inertia_vectors, dtype=float)
-    half_turns = Rotation.from_rotvec(np.pi * axes / np.linalg.norm(axes, axis=1, keepdims=True)).as_matrix()
-    found = [turn for turn in half_turns if rotation_error_deg(turn, np.eye(3), symmetry) > TURNOVER_SAME_DEG]
+    def half_turns(axes: np.ndarray) -> np.ndarray:
+        return Rotation.from_rotvec(np.pi * axes / np.linalg.norm(axes, axis=1, keepdims=True)).as_matrix()
+
+    found = [turn for turn in half_turns(np.asarray(mesh.principal_inertia_vectors, dtype=float))
+             if rotation_error_deg(turn, np.eye(3), symmetry) > TURNOVER_SAME_DEG]
+    box_axes = np.asarray(mesh.bounding_box_oriented.primitive.transform, dtype=float)[:3, :3].T
+    for turn in half_turns(box_axes):
+        if rotation_error_deg(turn, np.eye(3), symmetry) > TURNOVER_SAME_DEG and \
+                all(rotation_error_deg(turn, other, symmetry) > TURNOVERS_DISTINCT_DEG for other in found):
+            found.append(turn)
     return np.array(found) if found else None
 
 
@@ -501,7 +515,8 @@ class Locator:
             best_score, best = settled[0], self.replaced(estimate, *settled[1:])
         rivals = []
         for turn in self.turnovers:
-            found = self.settle(state, self.seated(state, turned_about(estimate.pose, turn, self.turn_centre)), grouping)
+            start = self.placed_like(state, turned_about(estimate.pose, turn, self.turn_centre), estimate.pose)
+            found = self.settle(state, start, grouping)
             if found is None:
                 continue
             rivals.append(found)
@@ -512,6 +527,21 @@ class Locator:
             and mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
             for value, refined, _ in rivals + ([] if settled is None else [settled]))
         return best
+
+    def placed_like(self, state: ScanState, turned: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """`turned` moved across so that its outline seen from above is centred where `pose`'s is, and seated on
+        the scan (`seated`): a bracket turned over about the axis of the leg seen lands on that leg, wherever
+        the middle of the whole part's extent is."""
+        centres = []
+        for each in (turned, pose):
+            footprint = np.isfinite(self.model.heights(each, state.calibration))
+            if not footprint.any():
+                return self.seated(state, turned)
+            rows, cols = np.nonzero(footprint)
+            centres.append((cols.mean() * state.calibration.x_pitch_mm, rows.mean() * state.calibration.y_pitch_mm))
+        placed = turned.copy()
+        placed[:2, 3] += np.subtract(centres[1], centres[0])
+        return self.seated(state, placed)
 
     def seated(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """`pose` moved up or down by the median height difference between the scan and the posed model, where

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from database.build import DatabaseConfig, build_database
 from registration.locate import Locator, explanation_score, unexplained_share
 from registration.match import match_pick
+from registration.metrics import mssd, rotation_error_deg
 from registration.verify import PosedModel, VerifyConfig, verify_pose
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -122,7 +123,6 @@ def test_a_pick_a_little_off_is_ambiguous_where_its_turnover_explains_the_scan_a
     # a channel on its side, its pick 1 mm and 3 deg off: refined again, the pose turned over (opening the other
     # way) explains the scan as well as the pick does; judged against the pick as it came, before its own second
     # refinement, the turnover seemed better and replaced it, unflagged (seq04-0004 of the development seeds)
-    from registration.metrics import mssd
     from registration.pose import PoseEstimate
 
     channel, locator = channel_locator
@@ -172,7 +172,6 @@ def test_a_lone_channel_open_side_up_is_picked(channel_database_10deg):
     truth = lying_flat(channel.mesh, 42.0, 65.7, Rotation.from_euler("z", 95.6, degrees=True).as_matrix())
     scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR), np.random.default_rng(0),
                       name="channel")
-    from registration.metrics import mssd
 
     picks = Locator(database).locate(scene.scan).picks
     assert picks and mssd(picks[0].pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
@@ -193,7 +192,6 @@ def test_a_pick_turned_over_that_explains_the_scan_better_replaces_it(channel_lo
     offered = PoseEstimate(upside_down, upside_down, 1.0, 1.0, 0.0, 0.5, 0)
     turned = locator.turn_over(state, offered, segment,
                                explanation_score(locator.verdict(state, upside_down), segment))
-    from registration.metrics import mssd
 
     assert mssd(turned.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
     assert turned.confidence > 0.9 and not turned.ambiguous
@@ -224,7 +222,6 @@ def test_a_part_that_is_not_the_database_s_is_not_picked(shape):
 def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned_deg):
     # a plate lying flat: ICP sees only horizontal faces and cannot observe the turn about the vertical
     from registration.refine import RefineConfig, align_outline
-    from registration.metrics import rotation_error_deg
 
     plate = zoo_part("plate")
     truth = lying_flat(plate.mesh)
@@ -240,3 +237,26 @@ def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned
     # the outline's resolution
     assert rotation_error_deg(aligned, truth) < (0.2 if turned_deg == 0 else 0.75)
     assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5
+
+
+def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg():
+    # its short leg face up, its long leg hanging into the pile from one edge: turned over about the leg's own axis
+    # (the model's x, 24 deg off every principal axis of inertia) and placed on the outline it showed, the long
+    # leg hangs from the other edge and the scan from above is the same (development crowded-0000: picked 36 mm
+    # off, unflagged, the true pose among no turnover tried)
+    from registration.locate import turned_about
+
+    bracket = zoo_part("bracket")
+    database = build_database(bracket.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="bracket")
+    locator = Locator(database)
+    half_x = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
+    assert min(rotation_error_deg(half_x, turn) for turn in locator.turnovers) < 1.0
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec([0.0, -np.pi / 2, 0.0]).as_matrix()   # model +x up
+    pose[:3, 3] = (50.0, 50.0, 45.0)
+    scene = scan_pile(bracket, pose[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
+    state = locator.prepare(scene.scan)
+    placed = locator.placed_like(state, turned_about(pose, half_x, locator.turn_centre), pose)
+    seen, turned = (np.isfinite(locator.model.heights(p, state.calibration)) for p in (pose, placed))
+    assert (seen & turned).sum() / (seen | turned).sum() > 0.85
+    assert mssd(placed, pose, bracket.mesh.vertices, bracket.symmetry) > 15.0   # another pose, not the same one
