@@ -62,8 +62,7 @@ class LocateConfig:
         (`RoughConfig.refine_count` for the first): a U-channel open side up ranks its
         true views some 20-50th at the coarse level, behind views of a flat side that fit
         its web alone. A pose found so is a pick only where the scan agrees with it surely
-        (`VerifyConfig.sure_confidence`): searched wider, a grouping of pieces of several
-        brackets fitted one of them 35-64 mm off with confidence 0.80-0.94 (development seeds).
+        (`Locator.search`).
     max_picks : int
         Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
         does not end the search: a free part further down comes first if there is one.
@@ -316,10 +315,13 @@ class Locator:
             for retry, grouping in enumerate(candidate.groupings):  # the next grouping only if the one before fails
                 if accepted:
                     break
-                found, found_accepted, found_score = self.search(state, candidate, grouping, timer, bool(retry))
-                # a grouping tried again, wider, finds a pose that fits by accident more often: it must be sure
-                found_accepted = found_accepted and (not retry or found.confidence >= self.config.verify.sure_confidence)
-                if found is not None and (found_accepted or estimate is None or found.confidence > estimate.confidence):
+                regrouped = grouping is candidate.regrouped
+                found, found_accepted, found_score = self.search(state, candidate, grouping, timer, wider=bool(retry),
+                                                                 sure=regrouped)
+                # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, the
+                # regrouped one's only where nothing else does
+                if found is not None and (found_accepted or estimate is None
+                                          or (not regrouped and found.confidence > estimate.confidence)):
                     estimate, accepted, explained, score = found, found_accepted, candidate.judged(grouping), found_score
             if accepted and self.turnovers is not None:
                 with timer("icp"):
@@ -379,29 +381,49 @@ class Locator:
         x, y = pixel_coordinates(scan.shape, scan.calibration)
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
-    def search(self, state: ScanState, candidate: Candidate, grouping: np.ndarray,
-               timer: "StageTimer", retry: bool = False) -> tuple[PoseEstimate | None, bool, float]:
-        """Rough poses of `grouping`, refined and verified (`refine_and_verify`); wider on a `retry`
-        (`LocateConfig.retry_refine_count`).
+    def search(self, state: ScanState, candidate: Candidate, grouping: np.ndarray, timer: "StageTimer",
+               wider: bool = False, sure: bool = False) -> tuple[PoseEstimate | None, bool, float]:
+        """Rough poses of `grouping`, refined and verified (`refine_and_verify`).
+
+        `wider` (a grouping tried because the one before failed): where no pose is
+        accepted, the search runs again over `LocateConfig.retry_refine_count` templates
+        at full resolution, and a pose it finds among the templates not tried yet is
+        taken only where the scan agrees with it surely (`VerifyConfig.sure_confidence`):
+        searched wider, a grouping of pieces of several brackets fitted one of them
+        35-64 mm off with confidence 0.80-0.94 (development seeds). `sure`: every pose
+        found must be sure so (the regrouped grouping, `Candidate.regrouped`).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
-        run too where the tree's best pose is not one the scan agrees with surely
-        (`VerifyConfig.sure_confidence`), and the better of the two kept.
+        run too where the tree's best pose is not one the scan agrees with surely, and
+        the better of the two kept.
         """
         with timer("ncc"):
-            hypotheses = self.rough(state, grouping, wider=retry)
+            hypotheses = self.rough(state, grouping)
         with timer("icp"):
-            found = self.refine_and_verify(state, candidate, hypotheses, grouping)
-        estimate, accepted, _ = found
-        if self.index.tree is None or (accepted and estimate.confidence >= self.config.verify.sure_confidence):
+            found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
+        tried = {h.template for h in hypotheses}
+        if wider and not found[1]:
+            with timer("ncc"):
+                more = [h for h in self.rough(state, grouping, wider=True) if h.template not in tried]
+            with timer("icp"):
+                other = self.surely(self.refine_and_verify(state, candidate, more, grouping), True)
+            if other[1]:
+                return other
+        if self.index.tree is None or (found[1] and found[0].confidence >= self.config.verify.sure_confidence):
             return found
         with timer("ncc"):
-            tried = {h.template for h in hypotheses}
             more = [h for h in self.rough(state, grouping, exhaustive=True) if h.template not in tried]
         with timer("icp"):
-            other = self.refine_and_verify(state, candidate, more, grouping)
+            other = self.surely(self.refine_and_verify(state, candidate, more, grouping), sure)
         if other[0] is not None and (found[0] is None or (other[1], other[2]) > (found[1], found[2])):
             return other
+        return found
+
+    def surely(self, found: tuple[PoseEstimate | None, bool, float], sure: bool) -> tuple[PoseEstimate | None, bool, float]:
+        """`found` (estimate, accepted, score), accepted only where sure (`VerifyConfig.sure_confidence`) if `sure`."""
+        estimate, accepted, score = found
+        if sure and accepted and estimate.confidence < self.config.verify.sure_confidence:
+            return estimate, False, score
         return found
 
     def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False,

@@ -260,3 +260,24 @@ def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg():
     seen, turned = (np.isfinite(locator.model.heights(p, state.calibration)) for p in (pose, placed))
     assert (seen & turned).sum() / (seen | turned).sum() > 0.85
     assert mssd(placed, pose, bracket.mesh.vertices, bracket.symmetry) > 15.0   # another pose, not the same one
+
+
+def test_a_wider_search_on_retry_adds_to_the_first_and_does_not_replace_it(channel_database_10deg):
+    # re-scoring 64 templates instead of 16 changes which six distinct hypotheses are refined: a bracket whose
+    # alternative grouping the first search fitted right (0.41 mm) was fitted 1.25 mm off by the wider one alone,
+    # refused, and the scan got no pick; the wider search runs only where the first accepts nothing
+    from registration.locate import StageTimer
+    from registration.segment import segment_topmost
+
+    channel, database = channel_database_10deg
+    truth = lying_flat(channel.mesh, 50.0, 55.0, Rotation.from_euler("z", 30.0, degrees=True).as_matrix())
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN, sensor=SENSOR), np.random.default_rng(0),
+                      name="channel")
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.exclude)
+    first = locator.search(state, candidate, candidate.mask, StageTimer())
+    again = locator.search(state, candidate, candidate.mask, StageTimer(), wider=True)
+    assert first[1] and again[1]
+    np.testing.assert_array_equal(again[0].pose, first[0].pose)
+    assert mssd(first[0].pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
