@@ -519,9 +519,10 @@ class Locator:
         The scanner sees a part from above only, and NCC ranks views by their top: a plate
         upside down, or a U-channel on its side opening left or right, shows nearly or
         exactly the same top. Each half turn about a principal axis of the part that is
-        not one of its symmetries, about the middle of the part's extent (`extent_centre`:
-        the outline stays where it is) and seated on the scan (`seated`), is refined and verified like a hypothesis, and
-        judged as hypotheses are (`explanation_score`). So is the pick itself, refined once
+        not one of its symmetries (`turnovers`), about the middle of the part's extent
+        (`extent_centre`), placed on the outline the pick showed and seated on the scan
+        (`placed_like`), is refined and verified like a hypothesis, and judged as
+        hypotheses are (`explanation_score`). So is the pick itself, refined once
         more (`settle`), so that a turnover is not preferred for its second refinement
         alone; the pick's score is the better of `score` and that. A turnover better by
         `ambiguity_margin` replaces the pick; one as good (within the margin) that moves the
