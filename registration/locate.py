@@ -26,7 +26,7 @@ from scanner.spikes import SpikeConfig, remove_spikes
 from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
-from .rough import Hypothesis, RoughConfig, TemplateIndex, rough_poses
+from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
 from .rim import RimConfig, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
 from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
@@ -397,14 +397,18 @@ class Locator:
         run too where the tree's best pose is not one the scan agrees with surely, and
         the better of the two kept.
         """
+        # one coarse ranking for both searches where a wider one may follow (the exhaustive search's: the tree's
+        # descent depends on how many templates it is asked for)
+        exhaustive = self.config.rough.search != "tree"
         with timer("ncc"):
-            hypotheses = self.rough(state, grouping)
+            ranking = self.ranking(state, grouping) if wider and exhaustive else None
+            hypotheses = self.rough(state, grouping, ranking=ranking)
         with timer("icp"):
             found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
         tried = {h.template for h in hypotheses}
         if wider and not found[1]:
             with timer("ncc"):
-                more = [h for h in self.rough(state, grouping, wider=True) if h.template not in tried]
+                more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
             with timer("icp"):
                 other = self.surely(self.refine_and_verify(state, candidate, more, grouping), True)
             if other[1]:
@@ -427,14 +431,22 @@ class Locator:
         return found
 
     def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False,
-              wider: bool = False) -> list[Hypothesis]:
-        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked)."""
+              wider: bool = False, ranking=None) -> list[Hypothesis]:
+        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked; from
+        `ranking`, the coarse search's, if made already: `coarse_ranking`)."""
         searchable = np.isfinite(state.heights) & ~state.exclude
         config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
         if wider:
             config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))
         return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, config,
-                           distance=self.rotation_distance)
+                           distance=self.rotation_distance, ranking=ranking)
+
+    def ranking(self, state: ScanState, grouping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The exhaustive coarse search's ranking of `grouping`, long enough for the wider search too."""
+        searchable = np.isfinite(state.heights) & ~state.exclude
+        config = replace(self.config.rough, refine_count=max(self.config.rough.refine_count,
+                                                             self.config.retry_refine_count))
+        return coarse_ranking(state.heights, searchable, grouping, self.index, state.calibration, config)
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
                           grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool, float]:

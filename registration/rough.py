@@ -605,7 +605,8 @@ class SearchWindow:
 
 
 def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, index: TemplateIndex,
-                calibration: Calibration, config: RoughConfig, distance=None) -> list[Hypothesis]:
+                calibration: Calibration, config: RoughConfig, distance=None,
+                ranking: tuple[np.ndarray, np.ndarray] | None = None) -> list[Hypothesis]:
     """Rough poses of the segmented candidate, best first.
 
     A placement is scored by its depth error (RMS height difference once the best
@@ -628,6 +629,9 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     distance : callable, optional
         ``distance(R1, R2) -> degrees`` between two rotations up to the part's
         symmetry, to keep only distinct hypotheses.
+    ranking : (ranked, corners), optional
+        Step 1's answer for these very inputs (`coarse_ranking`), made already for at
+        least `config.refine_count` templates: its first `refine_count` are re-scored.
 
     Returns
     -------
@@ -637,12 +641,30 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     db, f = index.database, index.factor
     reach = search_reach(config, calibration, f)
     window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
-    search = tree_search if config.search == "tree" and index.tree is not None else coarse_search
-    ranked, corners = search(index, window, reach, config)
+    if ranking is None:
+        search = tree_search if config.search == "tree" and index.tree is not None else coarse_search
+        ranked, corners = search(index, window, reach, config)
+    else:
+        ranked, corners = ranking[0][:config.refine_count], ranking[1][:config.refine_count]
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
                              config.robust_mm, config.min_iou, index.pixels)
     chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
+
+
+def coarse_ranking(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, index: TemplateIndex,
+                   calibration: Calibration, config: RoughConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of `rough_poses` alone, over every template (`coarse_search`): the `config.refine_count` best
+    templates, best first, and each one's placement.
+
+    The best `n` of it are the best `n` of a ranking made for fewer (the templates are
+    sorted once and cut), so one ranking serves a search and, where that accepts
+    nothing, a wider one (`Locator.search`).
+    """
+    db, f = index.database, index.factor
+    reach = search_reach(config, calibration, f)
+    window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
+    return coarse_search(index, window, reach, config)
 
 
 def search_reach(config: RoughConfig, calibration: Calibration, factor: int) -> tuple[int, int]:
@@ -1194,5 +1216,5 @@ def _parabola_offset(values: np.ndarray, r: int, c: int, axis: int) -> float:
 
 
 __all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_search",
-           "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses",
+           "coarse_ranking", "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses",
            "search_reach", "shifted_patches", "template_pose", "tree_search"]

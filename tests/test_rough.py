@@ -518,3 +518,28 @@ def test_compiled_fine_search_error_is_numpys_to_the_bit(robust_mm, shape):
     assert np.isfinite(compiled).sum() > k * 9 // 2
     assert compiled.dtype == reference.dtype
     np.testing.assert_array_equal(compiled, reference)
+
+
+@pytest.mark.parametrize("count", [16, 64])
+def test_one_coarse_ranking_serves_a_search_and_a_wider_one(bolt, database, index, count):
+    # Locator.search ranks the templates once and re-scores the best 16, then (where none is accepted) the best 64:
+    # each must be what a search of its own finds, to the bit
+    from dataclasses import replace
+
+    from registration.rough import coarse_ranking
+
+    k = _grid_rotation(database, 60.0, 0.0)
+    _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
+    config = LocateConfig.for_database(database).rough
+
+    def distance(a, b):
+        return rotation_error_deg(a, b, database.symmetry)
+
+    ranking = coarse_ranking(heights, valid, candidate, index, calibration, replace(config, refine_count=64))
+    searched = replace(config, refine_count=count)
+    alone = rough_poses(heights, valid, candidate, index, calibration, searched, distance=distance)
+    shared = rough_poses(heights, valid, candidate, index, calibration, searched, distance=distance, ranking=ranking)
+    assert len(alone) == len(shared) > 0
+    for a, b in zip(alone, shared):
+        assert a.template == b.template
+        np.testing.assert_array_equal(a.pose, b.pose)
