@@ -199,10 +199,11 @@ class ScanState:
 
 
 def turnovers(mesh, symmetry) -> np.ndarray | None:
-    """Half turns about the part's own axes that are not among its symmetries, (n, 3, 3), each once.
+    """Half turns about the part's own axes that are not among its symmetries, (n, 3, 3).
 
     The axes are the principal axes of inertia and those of the part's oriented bounding
-    box: for a box-like part they are the same; for an angle bracket the principal axes lie
+    box that are not within `TURNOVERS_DISTINCT_DEG` of them: for a box-like part they
+    are the same; for an angle bracket the principal axes lie
     24 degrees off its legs, and only a half turn about a leg's own axes turns the bracket
     over onto the outline it showed (its hidden leg moved to the other edge of the leg seen).
     None where there is none: for a part round about an axis with a flip (a washer, a
