@@ -160,10 +160,9 @@ def scores_by_numpy():
 
 def search_windows(locator, scans) -> list[tuple]:
     """The first search window (and reach) of each scan, as `rough_poses` cuts them."""
-    from registration.rough import SearchWindow, search_reach
+    from registration.rough import search_window
     from registration.segment import segment_topmost
 
-    config, f = locator.config.rough, locator.index.factor
     windows = []
     for scan in scans:
         state = locator.prepare(scan)
@@ -171,11 +170,8 @@ def search_windows(locator, scans) -> list[tuple]:
                                     locator.config.spikes.max_spike_px)
         if candidate is None:
             continue
-        calibration = state.calibration
-        reach = search_reach(config, calibration, f)
-        valid = np.isfinite(state.heights) & ~state.exclude
-        windows.append((SearchWindow.around(state.heights, valid, candidate.mask,
-                                            locator.database.template_shape, reach), reach))
+        windows.append(search_window(state.heights, state.searchable(), candidate.mask, locator.index,
+                                     state.calibration, locator.config.rough))
     return windows
 
 

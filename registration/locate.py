@@ -193,6 +193,10 @@ class ScanState:
     exclude: np.ndarray
     floor_mm: float | None = None
 
+    def searchable(self) -> np.ndarray:
+        """(H, W) bool: the pixels a template may be compared with (valid, not excluded)."""
+        return np.isfinite(self.heights) & ~self.exclude
+
     def set_aside(self, mask: np.ndarray, margin_px: int) -> None:
         """Leave `mask` (and `margin_px` around it) out of the search for further parts."""
         self.exclude |= compiled.dilate(mask, margin_px)
@@ -435,19 +439,20 @@ class Locator:
               wider: bool = False, ranking=None) -> list[Hypothesis]:
         """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked; from
         `ranking`, the coarse search's, if made already: `coarse_ranking`)."""
-        searchable = np.isfinite(state.heights) & ~state.exclude
-        config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
-        if wider:
-            config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))
-        return rough_poses(state.heights, searchable, grouping, self.index, state.calibration, config,
-                           distance=self.rotation_distance, ranking=ranking)
+        return rough_poses(state.heights, state.searchable(), grouping, self.index, state.calibration,
+                           self.rough_config(exhaustive, wider), distance=self.rotation_distance, ranking=ranking)
 
     def ranking(self, state: ScanState, grouping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The exhaustive coarse search's ranking of `grouping`, long enough for the wider search too."""
-        searchable = np.isfinite(state.heights) & ~state.exclude
-        config = replace(self.config.rough, refine_count=max(self.config.rough.refine_count,
-                                                             self.config.retry_refine_count))
-        return coarse_ranking(state.heights, searchable, grouping, self.index, state.calibration, config)
+        return coarse_ranking(state.heights, state.searchable(), grouping, self.index, state.calibration,
+                              self.rough_config(wider=True))
+
+    def rough_config(self, exhaustive: bool = False, wider: bool = False) -> RoughConfig:
+        """The NCC search's settings, for the exhaustive search or re-scoring `retry_refine_count` templates if asked."""
+        config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
+        if wider:
+            config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))
+        return config
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
                           grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool, float]:
@@ -550,8 +555,9 @@ class Locator:
         if settled is not None and settled[0] > score:
             best_score, best = settled[0], self.replaced(estimate, *settled[1:])
         rivals = []
+        outline = self.outline_centre_mm(state, estimate.pose)
         for turn in self.turnovers:
-            start = self.placed_like(state, turned_about(estimate.pose, turn, self.turn_centre), estimate.pose)
+            start = self.placed_like(state, turned_about(estimate.pose, turn, self.turn_centre), outline)
             found = self.settle(state, start, grouping)
             if found is None:
                 continue
@@ -564,20 +570,24 @@ class Locator:
             for value, refined, _ in rivals + ([] if settled is None else [settled]))
         return best
 
-    def placed_like(self, state: ScanState, turned: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """`turned` moved across so that its outline seen from above is centred where `pose`'s is, and seated on
-        the scan (`seated`): a bracket turned over about the axis of the leg seen lands on that leg, wherever
-        the middle of the whole part's extent is."""
-        centres = []
-        for each in (turned, pose):
-            footprint = np.isfinite(self.model.heights(each, state.calibration))
-            if not footprint.any():
-                return self.seated(state, turned)
-            rows, cols = np.nonzero(footprint)
-            centres.append((cols.mean() * state.calibration.x_pitch_mm, rows.mean() * state.calibration.y_pitch_mm))
+    def placed_like(self, state: ScanState, turned: np.ndarray, outline_mm: np.ndarray | None) -> np.ndarray:
+        """`turned` moved across so that its outline seen from above is centred on `outline_mm` (the pick's,
+        `outline_centre_mm`), and seated on the scan (`seated`): a bracket turned over about the axis of the leg
+        seen lands on that leg, wherever the middle of the whole part's extent is."""
+        centre = self.outline_centre_mm(state, turned)
+        if centre is None or outline_mm is None:
+            return self.seated(state, turned)
         placed = turned.copy()
-        placed[:2, 3] += np.subtract(centres[1], centres[0])
+        placed[:2, 3] += outline_mm - centre
         return self.seated(state, placed)
+
+    def outline_centre_mm(self, state: ScanState, pose: np.ndarray) -> np.ndarray | None:
+        """(x, y) of the middle of the posed model's outline seen from above, in scan mm; None off the scan."""
+        footprint = np.isfinite(self.model.heights(pose, state.calibration))
+        if not footprint.any():
+            return None
+        rows, cols = np.nonzero(footprint)
+        return np.array([cols.mean() * state.calibration.x_pitch_mm, rows.mean() * state.calibration.y_pitch_mm])
 
     def seated(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """`pose` moved up or down by the median height difference between the scan and the posed model, where

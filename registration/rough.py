@@ -639,8 +639,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
         At most `config.top_k`.
     """
     db, f = index.database, index.factor
-    reach = search_reach(config, calibration, f)
-    window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
+    window, reach = search_window(heights, valid, candidate, index, calibration, config)
     if ranking is None:
         search = tree_search if config.search == "tree" and index.tree is not None else coarse_search
         ranked, corners = search(index, window, reach, config)
@@ -661,10 +660,16 @@ def coarse_ranking(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray
     sorted once and cut), so one ranking serves a search and, where that accepts
     nothing, a wider one (`Locator.search`).
     """
-    db, f = index.database, index.factor
-    reach = search_reach(config, calibration, f)
-    window = SearchWindow.around(heights, valid, candidate, db.template_shape, reach)
+    window, reach = search_window(heights, valid, candidate, index, calibration, config)
     return coarse_search(index, window, reach, config)
+
+
+def search_window(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, index: TemplateIndex,
+                  calibration: Calibration, config: RoughConfig) -> tuple["SearchWindow", tuple[int, int]]:
+    """The part of the scan the search places templates in (`SearchWindow.around` the candidate), and its reach
+    (`search_reach`)."""
+    reach = search_reach(config, calibration, index.factor)
+    return SearchWindow.around(heights, valid, candidate, index.database.template_shape, reach), reach
 
 
 def search_reach(config: RoughConfig, calibration: Calibration, factor: int) -> tuple[int, int]:
@@ -1216,5 +1221,5 @@ def _parabola_offset(values: np.ndarray, r: int, c: int, axis: int) -> float:
 
 
 __all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_search",
-           "coarse_ranking", "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses",
+           "coarse_ranking", "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses", "search_window",
            "search_reach", "shifted_patches", "template_pose", "tree_search"]

@@ -256,7 +256,7 @@ def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg():
     pose[:3, 3] = (50.0, 50.0, 45.0)
     scene = scan_pile(bracket, pose[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
     state = locator.prepare(scene.scan)
-    placed = locator.placed_like(state, turned_about(pose, half_x, locator.turn_centre), pose)
+    placed = locator.placed_like(state, turned_about(pose, half_x, locator.turn_centre), locator.outline_centre_mm(state, pose))
     seen, turned = (np.isfinite(locator.model.heights(p, state.calibration)) for p in (pose, placed))
     assert (seen & turned).sum() / (seen | turned).sum() > 0.85
     assert mssd(placed, pose, bracket.mesh.vertices, bracket.symmetry) > 15.0   # another pose, not the same one

@@ -16,8 +16,8 @@ from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
 from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search, distinct,
                                 fine_search, inner_masks, masked_ncc, numpy_placement_error, placement_error,
-                                placement_hypothesis, pool, rough_poses, shifted_patches, template_pose, tree_search,
-                                search_reach, truncated_depth_error)
+                                placement_hypothesis, pool, rough_poses, search_window, shifted_patches,
+                                template_pose, tree_search, truncated_depth_error)
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
@@ -337,8 +337,7 @@ def test_coarse_search_ranks_the_right_template(bolt, database, index):
     _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
     config = LocateConfig.for_database(database).rough
     f = index.factor
-    reach = search_reach(config, calibration, f)
-    window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
+    window, reach = search_window(heights, valid, candidate, index, calibration, config)
     ranked, corners = coarse_search(index, window, reach, config)
     assert len(ranked) == len(corners) <= config.refine_count
     close = [rotation_error_deg(database.rotations[j], database.rotations[k], database.symmetry) <= 10.0 + 1e-6
@@ -357,8 +356,7 @@ def test_tree_search_descends_to_the_right_template(bolt, database, x_deg, z_deg
     k = _grid_rotation(database, x_deg, z_deg)
     _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
     f = index.factor
-    reach = search_reach(config, calibration, f)
-    window = SearchWindow.around(heights, valid, candidate, database.template_shape, reach)
+    window, reach = search_window(heights, valid, candidate, index, calibration, config)
     ranked, corners = tree_search(index, window, reach, config)
     exhaustive, exhaustive_corners = coarse_search(index, window, reach, config)
     assert ranked[0] == exhaustive[0]
