@@ -12,6 +12,8 @@ from click.testing import CliRunner
 from registration.cli import main
 from scanner.scene import load_ground_truth
 
+from helpers import simulated_workspace
+
 SUBCOMMANDS = ["simulate", "show", "build-db", "show-db", "locate", "evaluate", "demo"]
 
 
@@ -23,14 +25,7 @@ def runner():
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
     """Two simulated scans, a corrupt one, and a 10-degree database."""
-    folder = tmp_path_factory.mktemp("cli")
-    runner = CliRunner()
-    result = runner.invoke(main, ["simulate", "-o", str(folder / "scans"), "--count", "2", "--parts", "6",
-                                  "--seed", "4"])
-    assert result.exit_code == 0, result.output
-    result = runner.invoke(main, ["build-db", "-o", str(folder / "db.npz"), "--step", "10"])
-    assert result.exit_code == 0, result.output
-    return folder
+    return simulated_workspace(tmp_path_factory.mktemp("cli"), count=2, parts=6, seed=4)
 
 
 def one_line_error(result) -> str:

@@ -11,6 +11,8 @@ from skimage import measure, morphology
 
 from scanner import compiled
 
+from helpers import random_heights
+
 
 def _masks(seed: int, count: int = 60):
     """Random masks of random sizes (1 px to 50 px a side) and densities, some with thin lines and borders set."""
@@ -22,12 +24,7 @@ def _masks(seed: int, count: int = 60):
 
 def _heights(seed: int, count: int = 60):
     """Random height maps: rough slopes with steps, some missing pixels."""
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        shape = tuple(int(v) for v in rng.integers(1, 50, 2))
-        heights = rng.normal(0.0, 2.0, shape).cumsum(axis=int(rng.integers(0, 2)))
-        heights[rng.random(shape) < rng.random() * 0.5] = np.nan
-        yield heights
+    return random_heights(seed, count, largest_px=50, sigma_mm=2.0, missing=0.5)
 
 
 def _graph_components(heights: np.ndarray, max_jump_mm: float) -> tuple[np.ndarray, int]:

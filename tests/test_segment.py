@@ -18,6 +18,7 @@ from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 
+from helpers import random_heights
 from poses import FLOOR_MM, lying_flat, lying_pose, resting_on
 
 
@@ -209,13 +210,8 @@ def test_label_regions_leave_out_pixels_not_kept():
 
 
 def _random_heights(seed: int, count: int = 25):
-    """Seeded random height maps: rough slopes with steps and missing pixels, 1 to 40 px a side."""
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        shape = tuple(int(v) for v in rng.integers(1, 40, 2))
-        heights = rng.normal(0.0, 1.5, shape).cumsum(axis=int(rng.integers(0, 2)))
-        heights[rng.random(shape) < rng.random() * 0.4] = np.nan
-        yield heights
+    """Seeded random height maps: rough slopes with steps and missing pixels, 1 to 39 px a side."""
+    return random_heights(seed, count, largest_px=40, sigma_mm=1.5, missing=0.4)
 
 
 def test_depth_edges_equal_the_pixel_by_pixel_reference_on_random_maps():

@@ -18,6 +18,8 @@ from registration.batch import WorkerSetup, locate_in_worker, parallel_records
 from registration.cli import main
 from registration.threads import max_workers, pin_threads, pinned_threads, restore_threads, thread_limits
 
+from helpers import simulated_workspace
+
 # The scan the dying job kills its worker process on.
 DEADLY_SCAN = "pile0001.png"
 
@@ -25,14 +27,7 @@ DEADLY_SCAN = "pile0001.png"
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     """Three small simulated scans (seeds 21-23, 8 bolts) and a 10-degree bolt database."""
-    folder = tmp_path_factory.mktemp("workers")
-    runner = CliRunner()
-    result = runner.invoke(main, ["simulate", "-o", str(folder / "scans"), "--count", "3", "--seed", "21",
-                                  "--parts", "8"])
-    assert result.exit_code == 0, result.output
-    result = runner.invoke(main, ["build-db", "-o", str(folder / "db.npz"), "--step", "10"])
-    assert result.exit_code == 0, result.output
-    return folder
+    return simulated_workspace(tmp_path_factory.mktemp("workers"), count=3, parts=8, seed=21)
 
 
 def lines_without_timing(path: Path) -> list[str]:
