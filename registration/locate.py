@@ -27,9 +27,9 @@ from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
-from .rim import RimConfig, rim_exclusion
-from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
-from .verify import PosedModel, VerifyConfig, edge_heights, verify_pose
+from .rim import RimConfig, frame_in_layers, rim_exclusion
+from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
+from .verify import PosedModel, VerifyConfig, compare_poses, edge_heights, verify_pose
 
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
@@ -86,11 +86,17 @@ class LocateConfig:
         Whether a pick turned over about the part's own axes is tried too (`Locator.turn_over`),
         for a part not sampled as round (a part round about an axis shows its two ends
         apart from any side: a bolt's head, a bushing's flange).
-    ambiguity_margin : float
-        ...and replaces the pick when it explains the scan better by this (agreement less
-        contradictions, as hypotheses are ranked), or explains it as well when within this...
+    decisive_mm2 : float
+        ...and the scan tells a turnover from the pick where it gives one of them this much
+        area more (`verify.compare_poses`: agreeing less seen through, where the two differ)...
+    decisive_share : float
+        ...and this share of the pixels where they differ, at least. On development seeds
+        (140000), where the scan showed the difference between a pick and its turnover it
+        gave one of them 14-72 mm2 more, 50-100 % of the pixels where they differ, and the
+        right one; where it could not (a channel on its side, a plate on its edge), 0-2 mm2.
     ambiguity_mm : float
-        ...and is another pose when some vertex lies farther than this from where the pick puts it.
+        A turnover the scan does not tell from the pick makes it ambiguous where some vertex
+        lies farther than this from where the pick puts it.
     gripper : registration.grasp.Gripper or None
         With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
     pick_points : tuple of registration.grasp.PickPoint or None
@@ -115,7 +121,8 @@ class LocateConfig:
     source_margin_px: int = 2
     floor_percentile: float = 0.5
     check_ambiguity: bool = True
-    ambiguity_margin: float = 0.02
+    decisive_mm2: float = 2.5
+    decisive_share: float = 0.5
     ambiguity_mm: float = 1.0
     gripper: "Gripper | None" = None
     pick_points: "tuple[PickPoint, ...] | None" = None
@@ -137,7 +144,7 @@ class LocateConfig:
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
                                 # the rough pose is off by up to half a grid step and a few pixels
                                 max_shift_mm=8 * pitch, max_turn_deg=3 * step),
-            verify=VerifyConfig(agree_mm=pitch),
+            verify=VerifyConfig(agree_mm=pitch, differ_mm=4 * pitch),
             source_depth_mm=4 * pitch,
         )
         return replace(config, **overrides)
@@ -184,6 +191,9 @@ class ScanState:
         tops (rim, floor), and parts already dealt with.
     floor_mm : float or None
         What parts lie on: the bin's floor if a bin is given, else the scan's lowest surface.
+    rim_sought : bool
+        Whether the bin's rim is known (given, or found above the parts) or was looked for
+        below the top already (`Locator.look_for_rim`).
     """
 
     heights: np.ndarray
@@ -192,6 +202,7 @@ class ScanState:
     camera: Camera | None
     exclude: np.ndarray
     floor_mm: float | None = None
+    rim_sought: bool = False
 
     def searchable(self) -> np.ndarray:
         """(H, W) bool: the pixels a template may be compared with (valid, not excluded)."""
@@ -226,19 +237,6 @@ def turnovers(mesh, symmetry) -> np.ndarray | None:
                 all(rotation_error_deg(turn, other, symmetry) > TURNOVERS_DISTINCT_DEG for other in found):
             found.append(turn)
     return np.array(found) if found else None
-
-
-def extent_centre(mesh) -> np.ndarray:
-    """The middle of the part's extent along its principal axes of inertia, in the model frame (3,).
-
-    A half turn about an axis through it leaves the part's outline where it was (a
-    U-channel on its side opening left, or right), where one through the centre of mass
-    would move it by the offset between the two.
-    """
-    vertices = np.asarray(mesh.vertices, float)
-    axes = np.asarray(mesh.principal_inertia_vectors, float)
-    along = vertices @ axes.T
-    return ((along.min(axis=0) + along.max(axis=0)) / 2) @ axes
 
 
 def turned_about(pose: np.ndarray, turn: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -295,7 +293,7 @@ class Locator:
         # a part sampled as round shows its ends apart from any side (a bolt's head, a bushing's flange)
         self.turnovers = turnovers(mesh, database.mesh_symmetry) \
             if self.config.check_ambiguity and not database.symmetry.continuous else None
-        self.turn_centre = extent_centre(mesh)
+        self.middle = np.asarray(mesh.bounds, float).mean(axis=0)
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
         # a flat face up leaves the turn about the vertical to its outline, within the sampling's half step
         # (not for a part sampled as round: its turn about its axis is `best_spin`'s)
@@ -339,6 +337,9 @@ class Locator:
                                             self.model.heights(estimate.pose, state.calibration),
                                             state.calibration, self.config, self.database)
             # -- end of the grasp
+            if not accepted:
+                with timer("segment"):
+                    self.look_for_rim(state)
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
@@ -361,7 +362,7 @@ class Locator:
         heights = remove_spikes(scan.heights, calibration.z_scale_mm, spikes).heights
         aside = oversized_tops(heights, calibration, self.config.segment, spikes.max_spike_px,
                                calibration.z_scale_mm)
-        rim, _ = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
+        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
         exclude = self.region_outside(scan) | aside | rim
         rest = np.where(exclude, np.nan, heights)
         if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:
@@ -369,13 +370,30 @@ class Locator:
             below = remove_spikes(rest, calibration.z_scale_mm, spikes)
             heights = np.where(below.spikes | below.blobs, np.nan, heights)
         camera = self.config.camera or estimate_camera(heights, calibration)
-        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights))
+        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None)
 
     def floor(self, heights: np.ndarray) -> float:
         """The bin's floor if given, else the scan's lowest surface (a low percentile of its heights)."""
         if self.config.bin is not None:
             return float(self.config.bin.floor_z_mm)
         return float(np.nanpercentile(heights, self.config.floor_percentile))
+
+    def look_for_rim(self, state: ScanState) -> None:
+        """Once per scan, where a part failed and no rim is known: a rim below the top of the parts heaped above
+        it (`rim.frame_in_layers` over `segment.wide_surfaces`), set aside for the parts still to look at.
+
+        Found from the top down (`prepare`), a rim is set aside only where it is the top: in
+        the development seeds' rim scenes parts lay above it in every scan, and its pieces,
+        cut apart by the wall's shadow, were segmented as parts, four of the six a scan
+        looks at (plate rim-0007: no pick, three free plates in the bin).
+        """
+        if state.rim_sought:
+            return
+        state.rim_sought = True
+        wide = wide_surfaces(state.heights, state.calibration, self.config.segment)
+        box = frame_in_layers(state.heights, wide, state.calibration, self.config.rim, state.floor_mm)
+        if box is not None:
+            state.exclude |= box.outside(state.heights.shape, state.calibration, self.config.rim.margin_mm)
 
     def region_outside(self, scan: Scan) -> np.ndarray:
         """Pixels outside the region of interest."""
@@ -531,63 +549,80 @@ class Locator:
 
     def turn_over(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray,
                   score: float) -> PoseEstimate:
-        """The pick, or the pick turned over about one of the part's own axes where that explains the scan better;
-        flagged ambiguous where a turned-over pose explains it as well.
+        """The pick, or the pick turned over about one of the part's own axes where the scan shows that instead;
+        flagged ambiguous where the scan cannot tell a turned-over pose from it.
 
         The scanner sees a part from above only, and NCC ranks views by their top: a plate
-        upside down, or a U-channel on its side opening left or right, shows nearly or
-        exactly the same top. Each half turn about a principal axis of the part that is
-        not one of its symmetries (`turnovers`), about the middle of the part's extent
-        (`extent_centre`), placed on the outline the pick showed and seated on the scan
-        (`placed_like`), is refined and verified like a hypothesis, and judged as
-        hypotheses are (`explanation_score`). So is the pick itself, refined once
-        more (`settle`), so that a turnover is not preferred for its second refinement
-        alone; the pick's score is the better of `score` and that. A turnover better by
-        `ambiguity_margin` replaces the pick; one as good (within the margin) that moves the
-        part by more than `ambiguity_mm` (least over its symmetries, at the farthest vertex)
-        makes the pick ambiguous.
+        upside down or on its edge, a U-channel on its side opening left or right, or an
+        angle bracket with its short leg up and its long leg hanging from one edge or the
+        other, or bent back under it, shows nearly or exactly the same top. The pick is
+        refined once more (`settle`) and kept so where that explains the scan better
+        (`explanation_score` against `score`). Each half turn about an axis of the part
+        that is not one of its symmetries (`turnovers`), about the middle of what the scan
+        shows of the pick (`seen_centre`), seated on the scan (`seated`), is refined and
+        verified like a hypothesis. The two are then weighed where they differ only
+        (`told_apart`): judged on their whole footprints, a pose a pixel off its rival
+        scores a few percent less for that alone (development channel pile-0000: right to
+        1.1 mm, replaced by its turnover 19 mm off). A turnover the scan shows replaces
+        the pick; one it cannot tell from the pick, that moves the part by more than
+        `ambiguity_mm` (least over its symmetries, at the farthest vertex), makes the pick
+        ambiguous.
         """
-        margin = self.config.ambiguity_margin
-        best, best_score = estimate, score
-        # the pick refined once more, as each turned-over pose is: judged as they are, or a turnover that only
-        # had a second refinement would seem to explain the scan better than the pick it came from
-        settled = self.settle(state, estimate.pose, grouping)
-        if settled is not None and settled[0] > score:
-            best_score, best = settled[0], self.replaced(estimate, *settled[1:])
-        rivals = []
-        outline = self.outline_centre_mm(state, estimate.pose)
-        for turn in self.turnovers:
-            start = self.placed_like(state, turned_about(estimate.pose, turn, self.turn_centre), outline)
-            found = self.settle(state, start, grouping)
-            if found is None:
-                continue
-            rivals.append(found)
-            if found[0] > best_score + margin:
-                best, best_score = self.replaced(estimate, *found[1:]), found[0]
+        best, verdict = estimate, None
+        # the pick refined once more, as each turned-over pose is: a turnover that only had a second refinement
+        # would otherwise seem to explain the scan better than the pick it came from
+        settled = self.settle(state, estimate.pose)
+        if settled is not None and explanation_score(settled[1], grouping) > score:
+            best, verdict = self.replaced(estimate, *settled), settled[1]
+        if verdict is None:
+            verdict = self.verdict(state, estimate.pose)
+        rivals, turned = self.turned_over(state, best.pose, verdict), False
+        for refined, other in rivals:
+            if self.told_apart(state, verdict, other) == 2:
+                best, verdict, turned = self.replaced(estimate, refined, other), other, True
+        if turned:
+            # replaced by a turnover: the pick as it is turned back from there, registered as well as the turnover
+            # is, rather than as ICP left it (development standing-0007: a channel on its side, its pick 1 mm off,
+            # was told apart from its turnover by that alone)
+            rivals += self.turned_over(state, best.pose, verdict)
         best.ambiguous = any(
-            abs(value - best_score) <= margin
-            and mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
-            for value, refined, _ in rivals + ([] if settled is None else [settled]))
+            mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
+            and self.told_apart(state, verdict, other) != 1
+            for refined, other in rivals + ([] if settled is None else [settled]))
         return best
 
-    def placed_like(self, state: ScanState, turned: np.ndarray, outline_mm: np.ndarray | None) -> np.ndarray:
-        """`turned` moved across so that its outline seen from above is centred on `outline_mm` (the pick's,
-        `outline_centre_mm`), and seated on the scan (`seated`): a bracket turned over about the axis of the leg
-        seen lands on that leg, wherever the middle of the whole part's extent is."""
-        centre = self.outline_centre_mm(state, turned)
-        if centre is None or outline_mm is None:
-            return self.seated(state, turned)
-        placed = turned.copy()
-        placed[:2, 3] += outline_mm - centre
-        return self.seated(state, placed)
+    def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:
+        """Every turnover of `pose` (`turnovers`), about the middle of what the scan shows of it (`seen_centre`,
+        from its `verdict`), seated on the scan, refined and verified (`settle`): those the scan accepts."""
+        centre = self.seen_centre(state, pose, verdict.agree)
+        return [found for turn in self.turnovers
+                if (found := self.settle(state, self.seated(state, turned_about(pose, turn, centre))))]
 
-    def outline_centre_mm(self, state: ScanState, pose: np.ndarray) -> np.ndarray | None:
-        """(x, y) of the middle of the posed model's outline seen from above, in scan mm; None off the scan."""
-        footprint = np.isfinite(self.model.heights(pose, state.calibration))
-        if not footprint.any():
-            return None
-        rows, cols = np.nonzero(footprint)
-        return np.array([cols.mean() * state.calibration.x_pitch_mm, rows.mean() * state.calibration.y_pitch_mm])
+    def told_apart(self, state: ScanState, first, second) -> int:
+        """Which of two verdicts' poses the scan shows where they differ (`verify.compare_poses`): 1 or 2 where it
+        gives one of them `decisive_mm2` and `decisive_share` of those pixels more than the other, else 0."""
+        comparison = compare_poses(state.heights, first.model_heights, second.model_heights, self.config.verify)
+        pixel_mm2 = state.calibration.x_pitch_mm * state.calibration.y_pitch_mm
+        needed = max(self.config.decisive_mm2 / pixel_mm2, self.config.decisive_share * comparison.pixels)
+        if comparison.first - comparison.second >= needed:
+            return 1
+        if comparison.second - comparison.first >= needed:
+            return 2
+        return 0
+
+    def seen_centre(self, state: ScanState, pose: np.ndarray, agree: np.ndarray | None) -> np.ndarray:
+        """The middle of the part's surface where the scan agrees with `pose` (`agree`), in the model frame (3,);
+        where it agrees nowhere, the middle of the part's bounding box.
+
+        A half turn about an axis through it leaves what the scan shows where it is: the
+        face up of a bracket's short leg stays in place while its long leg moves from one
+        edge to the other; a U-channel on its side opens the other way on the same wall.
+        """
+        if agree is None or int(agree.sum()) < MIN_SOURCE_POINTS:
+            return self.middle
+        points = organized_points(state.heights, state.calibration)[agree]
+        inverse = np.linalg.inv(pose)
+        return (points @ inverse[:3, :3].T + inverse[:3, 3]).mean(axis=0)
 
     def seated(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """`pose` moved up or down by the median height difference between the scan and the posed model, where
@@ -601,9 +636,9 @@ class Locator:
         seated[2, 3] += float(np.median(state.heights[seen] - model[seen]))
         return seated
 
-    def settle(self, state: ScanState, pose: np.ndarray, grouping: np.ndarray):
-        """`pose` refined and verified: (its `explanation_score`, the refinement, the verdict), or None if the
-        scan refutes it or shows too little of it."""
+    def settle(self, state: ScanState, pose: np.ndarray):
+        """`pose` refined and verified: (the refinement, its verdict), or None if the scan refutes it or shows too
+        little of it."""
         points = self.source_points(state, pose)
         if len(points) < MIN_SOURCE_POINTS:
             return None
@@ -611,7 +646,7 @@ class Locator:
         verdict = self.verdict(state, refined.pose)
         if not verdict.accepted:
             return None
-        return explanation_score(verdict, grouping), refined, verdict
+        return refined, verdict
 
     @staticmethod
     def replaced(estimate: PoseEstimate, refined, verdict) -> PoseEstimate:

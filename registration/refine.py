@@ -281,7 +281,9 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     where the scan agrees with it) should fall on the scan's edges (height jumps and the
     border of missing data). The shift along the weak directions' horizontal parts that
     brings them there (mean distance, by a distance transform of the edges, coarse to
-    fine within `max_shift_mm`) is applied to the pose.
+    fine within `max_shift_mm`) is applied to the pose along the weak directions
+    themselves: a tilted face (a bracket's leg on a slope) slides in its own plane, not
+    off it.
 
     Parameters
     ----------
@@ -303,7 +305,8 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
 
     from .segment import depth_edges
 
-    plane = weak[:2][:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    directions = weak[:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    plane = directions[:2]                               # their horizontal parts, what the outline shows
     footprint = np.isfinite(model_heights)
     if plane.shape[1] == 0 or not footprint.any():
         return pose
@@ -349,7 +352,8 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
                           window[0].start * calibration.y_pitch_mm + centre[1], pose[2, 3]])
         moved[:3, :3] = turn @ pose[:3, :3]
         moved[:3, 3] = pivot + turn @ (pose[:3, 3] - pivot)
-    moved[:2, 3] += basis @ best
+    # the shift seen from above, made along the weak directions themselves: a tilted face slides in its own plane
+    moved[:3, 3] += directions @ np.linalg.lstsq(plane, basis @ best, rcond=None)[0]
     return moved
 
 

@@ -84,6 +84,10 @@ class VerifyConfig:
         No part reaches deeper than this below the floor (the lowest surface the scan
         shows, or the bin's floor): a pose that does (a bracket's leg put pointing down
         where the scan cannot see it) is refused.
+    differ_mm : float
+        Two poses differ at a pixel where their heights do by more than this, or only one
+        of them is there (`compare_poses`): a pose a pixel off another differs from it by
+        less on most of its faces, and the scan cannot agree with both where they differ.
     """
 
     agree_mm: float = 0.5
@@ -101,6 +105,7 @@ class VerifyConfig:
     overhang_px: int = 4
     floor_tolerance_mm: float = 1.0
     max_violated: float = 0.05
+    differ_mm: float = 2.0
 
 
 @dataclass
@@ -253,6 +258,59 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
                 and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint_all,
                    model_heights, accepted, shadowed / max(int(judged.sum()), 1), sunk, agreeing)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """What the scan says between two poses of a part, where they differ (`compare_poses`).
+
+    Attributes
+    ----------
+    pixels : int
+        Scanned pixels where the two poses differ.
+    first, second : int
+        Of those, the pixels that agree with each pose, less those where the scan lies below it.
+    """
+
+    pixels: int
+    first: int
+    second: int
+
+
+def compare_poses(heights: np.ndarray, first: np.ndarray, second: np.ndarray, config: VerifyConfig) -> Comparison:
+    """Weigh two posed models against the scan on the pixels where they differ only.
+
+    A pick and its turnover (a plate upside down, a bracket's long leg at one edge of
+    its short leg or the other) mostly share what the scanner sees; judged on the whole
+    footprint, a pose a pixel off scores a few percent less than its rival for that
+    alone. Here only pixels where the two models lie more than `differ_mm` apart, or
+    where one of them is and the other is not, count: each pose gains the pixels that
+    agree with it and loses those where the scan lies below it (seen through it). A scan
+    above a pose (something may lie on it) or missing counts for neither. Pixels within
+    `edge_px` of either outline are left out, as in `verify_pose`.
+
+    Parameters
+    ----------
+    heights : (H, W) ndarray
+        Scan heights in mm (NaN: missing).
+    first, second : (H, W) ndarray
+        The two models' heights (`PosedModel.heights`, NaN off the model).
+    config : VerifyConfig
+    """
+    present = np.isfinite(first), np.isfinite(second)
+    if config.edge_px:
+        band = [footprint & ~compiled.erode(footprint, config.edge_px) for footprint in present]
+    else:
+        band = [np.zeros_like(footprint) for footprint in present]
+    with np.errstate(invalid="ignore"):
+        same = present[0] & present[1] & (np.abs(first - second) <= config.differ_mm)
+        differ = (present[0] | present[1]) & np.isfinite(heights) & ~same & ~band[0] & ~band[1]
+
+        def support(model: np.ndarray) -> int:
+            agree = int((differ & (np.abs(heights - model) <= config.agree_mm)).sum())
+            return agree - int((differ & (heights < model - config.agree_mm)).sum())
+
+        return Comparison(int(differ.sum()), support(first), support(second))
 
 
 def judged_margin_px(config: VerifyConfig) -> int:

@@ -141,18 +141,20 @@ def test_a_pick_a_little_off_is_ambiguous_where_its_turnover_explains_the_scan_a
     assert mssd(picked.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
 
-def test_a_turnover_turns_about_the_middle_of_the_part_and_leaves_its_outline_in_place():
+def test_a_turnover_turns_about_the_middle_of_what_the_scan_shows_and_leaves_it_in_place(channel_locator):
     # the channel's centre of mass lies 1.5 mm off the middle of its extent, toward its web: turned over about it,
     # a channel on its side would open the other way 3 mm beside where it lies, beyond ICP's reach on a flat top
-    from registration.locate import extent_centre, turned_about
+    from registration.locate import turned_about
 
-    channel = zoo_part("channel")
-    np.testing.assert_allclose(extent_centre(channel.mesh), (0.0, 0.0, 1.5), atol=1e-6)
+    channel, locator = channel_locator
     pose = lying_flat(channel.mesh, rotation=Rotation.from_rotvec([np.pi / 2, 0, 0]).as_matrix())
+    scene = scan_pile(channel, pose[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(4), name="channel")
+    state = locator.prepare(scene.scan)
     turn = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
-    model, calibration = PosedModel(channel.mesh), Calibration()
+    centre = locator.seen_centre(state, pose, locator.verdict(state, pose).agree)
+    model, calibration = locator.model, state.calibration
     before = np.isfinite(model.heights(pose, calibration))
-    after = np.isfinite(model.heights(turned_about(pose, turn, extent_centre(channel.mesh)), calibration))
+    after = np.isfinite(model.heights(turned_about(pose, turn, centre), calibration))
     about_mass = np.isfinite(model.heights(turned_about(pose, turn, np.zeros(3)), calibration))
     assert (before & after).sum() / (before | after).sum() > 0.97
     assert (before & about_mass).sum() / (before | about_mass).sum() < 0.8
@@ -239,16 +241,61 @@ def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned
     assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5
 
 
-def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg():
+@pytest.fixture(scope="module")
+def bracket_locator_60deg(bracket):
+    database = build_database(bracket.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="bracket")
+    return Locator(database)
+
+
+def test_the_turnovers_of_a_turnover_hold_the_pose_it_came_from(channel_locator):
+    # a channel on its side picked 2 deg off upright (development standing-0007: ICP left it 1 mm off) was told
+    # apart from its turnover, upright, by the tilt alone, and replaced by it unflagged, 19 mm off; the pick turned
+    # back from the turnover is registered as well as the turnover is, and the scan cannot tell the two apart
+    channel, locator = channel_locator
+    truth = lying_flat(channel.mesh, rotation=Rotation.from_euler("xyz", [-90.0, 0.0, 175.4], degrees=True).as_matrix())
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(3), name="channel")
+    state = locator.prepare(scene.scan)
+    tilted = truth.copy()
+    tilted[:3, :3] = Rotation.from_euler("x", 2.0, degrees=True).as_matrix() @ truth[:3, :3]
+    tilted_verdict = locator.verdict(state, tilted)
+    turnover, turnover_verdict = min(locator.turned_over(state, tilted, tilted_verdict),
+                                     key=lambda found: mssd(found[0].pose, truth, locator.check_points))
+    assert mssd(turnover.pose, truth, channel.mesh.vertices, channel.symmetry) > 15.0   # opening the other way
+    back = [found for found in locator.turned_over(state, turnover.pose, turnover_verdict)
+            if mssd(found[0].pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5]
+    assert back and locator.told_apart(state, turnover_verdict, back[0][1]) == 0
+
+
+def test_a_tilted_face_laid_on_its_outline_slides_in_its_own_plane():
+    # a plate on a 30 deg slope, 1 mm off up the slope: ICP cannot observe where it lies in its plane, the outline
+    # can; shifted across only (x, y), it left the plate 0.5 mm above the scan, which the depth check then read as
+    # seen through (a bracket's short leg on a slope, turned over, was refused so: development crowded-0001)
+    from registration.refine import RefineConfig, align_outline
+
+    plate = zoo_part("plate")
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("x", 30.0, degrees=True).as_matrix()
+    truth[:3, 3] = (50.0, 50.0, 25.0)
+    scene = scan_pile(plate, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(7), name="plate")
+    calibration = scene.scan.calibration
+    start = truth.copy()
+    start[:3, 3] += truth[:3, 1]                       # 1 mm along the plate's own y, up the slope
+    model = PosedModel(plate.mesh)
+    aligned = align_outline(start, truth[:3, :2], scene.scan.heights, model.heights(start, calibration), calibration,
+                            RefineConfig(max_shift_mm=2.0), edge_jump_mm=1.5, agree_mm=0.5)
+    off = aligned[:3, 3] - truth[:3, 3]
+    assert np.linalg.norm(off) < 0.5                   # back toward the truth...
+    assert abs(float(off @ truth[:3, 2])) < 0.05       # ...along the plate, not off it
+
+
+def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg(bracket, bracket_locator_60deg):
     # its short leg face up, its long leg hanging into the pile from one edge: turned over about the leg's own axis
-    # (the model's x, 24 deg off every principal axis of inertia) and placed on the outline it showed, the long
-    # leg hangs from the other edge and the scan from above is the same (development crowded-0000: picked 36 mm
-    # off, unflagged, the true pose among no turnover tried)
+    # (the model's x, 24 deg off every principal axis of inertia) through the middle of what the scan shows, the
+    # long leg hangs from the other edge and the scan from above is the same (development crowded-0000: picked
+    # 36 mm off, unflagged, the true pose among no turnover tried)
     from registration.locate import turned_about
 
-    bracket = zoo_part("bracket")
-    database = build_database(bracket.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="bracket")
-    locator = Locator(database)
+    locator = bracket_locator_60deg
     half_x = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
     assert min(rotation_error_deg(half_x, turn) for turn in locator.turnovers) < 1.0
     pose = np.eye(4)
@@ -256,10 +303,41 @@ def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg():
     pose[:3, 3] = (50.0, 50.0, 45.0)
     scene = scan_pile(bracket, pose[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
     state = locator.prepare(scene.scan)
-    placed = locator.placed_like(state, turned_about(pose, half_x, locator.turn_centre), locator.outline_centre_mm(state, pose))
+    centre = locator.seen_centre(state, pose, locator.verdict(state, pose).agree)
+    placed = locator.seated(state, turned_about(pose, half_x, centre))
     seen, turned = (np.isfinite(locator.model.heights(p, state.calibration)) for p in (pose, placed))
     assert (seen & turned).sum() / (seen | turned).sum() > 0.85
     assert mssd(placed, pose, bracket.mesh.vertices, bracket.symmetry) > 15.0   # another pose, not the same one
+
+
+def test_a_bracket_picked_with_its_long_leg_folded_under_is_turned_over_to_the_leg_the_scan_shows(
+        bracket, bracket_locator_60deg):
+    # its short leg face up on a slope, its long leg running on down the slope in view: offered with the long leg
+    # turned under the short one, where the scan cannot see it, the turnover about the short leg's axis shows the
+    # long leg. Placed so that its outline from above (both legs) was centred on the pick's (the short leg
+    # alone), it started 8 mm off the truth and was refused (development crowded-0001, 26 mm off at 0.99); turned
+    # about the middle of the short leg the scan shows, it starts on it
+    from registration.locate import turned_about
+    from registration.pose import PoseEstimate
+
+    locator = bracket_locator_60deg
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("xyz", [-179.0, 60.0, 116.4], degrees=True).as_matrix()
+    truth[:3, 3] = (50.0, 50.0, 40.0)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
+    state = locator.prepare(scene.scan)
+    vertices = np.asarray(bracket.mesh.vertices)
+    sheet = 2.0   # the zoo bracket's: the short leg spans x from the model's least x to it, and z above the long leg
+    short_leg_middle = np.array([vertices[:, 0].min() + sheet / 2, 0.0,
+                                 (vertices[:, 2].min() + sheet + vertices[:, 2].max()) / 2])
+    folded = turned_about(truth, Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix(), short_leg_middle)
+    verdict = locator.verdict(state, folded)
+    assert verdict.accepted and mssd(folded, truth, vertices, bracket.symmetry) > 20.0   # the scan does not refute it
+    segment = locator.verdict(state, truth).agree
+    picked = locator.turn_over(state, PoseEstimate(folded, folded, 1.0, 1.0, 0.0, verdict.confidence, 0), segment,
+                               explanation_score(verdict, segment))
+    assert mssd(picked.pose, truth, vertices, bracket.symmetry) < RIGHT_MSSD_MM
+    assert not picked.ambiguous
 
 
 def test_a_wider_search_on_retry_adds_to_the_first_and_does_not_replace_it(channel_database_10deg):

@@ -263,3 +263,31 @@ def test_verdict_on_the_crop_equals_the_whole_image_reference(bolt, model, confi
     expected = _full_image_verdict(heights, model, pose, calibration, config, CAMERA)
     assert {key: getattr(verdict, key) for key in expected} == expected
     np.testing.assert_array_equal(verdict.footprint, np.isfinite(model.heights(pose, calibration)))
+
+
+def test_two_poses_are_weighed_where_they_differ_only():
+    # an L seen from above, its short leg at the left edge (first) or the right (second) of a shared top
+    from registration.verify import VerifyConfig, compare_poses
+
+    config = VerifyConfig(agree_mm=0.5, differ_mm=2.0, edge_px=1)
+    top = np.full((20, 30), np.nan)
+    top[5:15, 5:25] = 30.0
+    first, second = top.copy(), top.copy()
+    first[5:15, 2:5] = 20.0     # the leg at the left, 10 mm below the top
+    second[5:15, 25:28] = 20.0  # ...or at the right
+    scan = np.full(top.shape, 10.0)            # the floor around
+    scan[5:15, 5:25] = 30.1                    # the shared top, as seen
+    scan[5:15, 2:5] = 20.2                     # the left leg, as seen
+    comparison = compare_poses(scan, first, second, config)
+    # the left leg's pixels off both outlines' edges agree with the first; where the second puts its leg the scan
+    # sees the floor, through it; the shared top counts for neither
+    leg = 8 * 2          # rows 6-13 and two of the leg's three columns: the outermost lies on the outline's edge
+    assert comparison.pixels == 2 * leg
+    assert comparison.first == leg and comparison.second == -leg
+
+    scan[5:15, 25:28] = 35.0                   # something lies across where the second puts its leg
+    covered = compare_poses(scan, first, second, config)
+    assert covered.first == leg and covered.second == 0   # a scan above a pose says nothing against it
+
+    scan[5:15, 2:5] = np.nan                   # the left leg in shadow: the scan cannot tell the two apart
+    assert compare_poses(scan, first, second, config).first == 0
