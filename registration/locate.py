@@ -340,7 +340,7 @@ class Locator:
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
         # top down as found, but a pick that may lie under something comes after those that do not
-        result.picks.sort(key=self.doubtful)
+        result.picks.sort(key=self.rank)
         del result.picks[self.config.max_picks:]
         result.timing_ms = timer.totals()
         return result
@@ -517,6 +517,13 @@ class Locator:
         close = (near & np.isfinite(heights) & ~state.exclude[window]
                  & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
+
+    def rank(self, pick: PoseEstimate) -> tuple[bool, bool]:
+        """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
+        doubtful, one whose pose the scan shows comes before an `ambiguous` one. A pose that may be the other of
+        two is wrong half the time, a part perhaps covered by a few percent of its footprint is mostly free
+        (development seeds 140000 and 150000: four channel scans whose only unambiguous picks were doubtful)."""
+        return self.doubtful(pick), pick.ambiguous
 
     def doubtful(self, pick: PoseEstimate) -> bool:
         """Whether something may lie on the pick (covered where seen, or shadowed by something higher),

@@ -359,3 +359,20 @@ def test_a_wider_search_on_retry_adds_to_the_first_and_does_not_replace_it(chann
     assert first[1] and again[1]
     np.testing.assert_array_equal(again[0].pose, first[0].pose)
     assert mssd(first[0].pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
+def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguous_one(channel_locator):
+    # every pick of a crowded channel bin was doubtful: the first found, on its side and ambiguous, came first and
+    # was 19 mm off; two picks after it were right to 0.3 mm, doubtful for 1-2 % of their footprint in shadow
+    # (development channel crowded-0008 of seeds 150000)
+    from registration.pose import PoseEstimate
+
+    _, locator = channel_locator
+    doubt = locator.config.verify.max_doubt
+    ambiguous = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.97, 0, ambiguous=True)
+    shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.96, 1, shadowed=2 * doubt)
+    free = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.90, 2)
+    assert locator.doubtful(ambiguous) and locator.doubtful(shadowed) and not locator.doubtful(free)
+    found = [ambiguous, shadowed, free]          # top down, as found
+    assert sorted(found, key=locator.rank) == [free, shadowed, ambiguous]
+    assert sorted([ambiguous, shadowed], key=locator.rank)[0] is shadowed
