@@ -11,11 +11,7 @@ is the corner of a rim. So the search is kept inside the bin:
 - otherwise, where the wide tops the segmentation set aside form a frame around the
   scene (`estimate_inner_box`: the smallest rotated rectangle round them is much larger
   than the band itself, and the band is thin), the inside of that frame, less the
-  wall's thickness measured on the band, is the bin, and what lies outside it is set aside;
-- where parts lie heaped above the rim, the top-down search stops at them and sets
-  nothing aside: once a part fails there, the wide surfaces at every height are looked
-  at, layer by layer (`frame_in_layers`), and no part is segmented outside the frame
-  found (`registration.locate.Locator.look_for_rim`).
+  wall's thickness measured on the band, is the bin, and what lies outside it is set aside.
 """
 
 from __future__ import annotations
@@ -168,26 +164,6 @@ def top_layer(heights: np.ndarray, aside: np.ndarray, depth_mm: float, percentil
         else np.inf
     with np.errstate(invalid="ignore"):
         return aside & (heights > top - depth_mm)
-
-
-def frame_in_layers(heights: np.ndarray, wide: np.ndarray, calibration: Calibration, config: RimConfig,
-                    floor_mm: float) -> InnerBox | None:
-    """The bin whose rim is one layer of the wide surfaces `wide` (`segment.wide_surfaces`), or None.
-
-    Layer by layer from the top down (each `layer_mm` deep, as `top_layer` takes them), the
-    first whose pixels make a frame round the scene (`estimate_inner_box`) is the rim. The
-    floor (within `layer_mm` of `floor_mm`) is never one: seen round a heap in the middle of
-    the bin, it can make a frame too.
-    """
-    with np.errstate(invalid="ignore"):
-        remaining = wide & (heights > floor_mm + config.layer_mm)
-    while remaining.any():
-        layer = top_layer(heights, remaining, config.layer_mm)
-        box = estimate_inner_box(layer, calibration, config)
-        if box is not None:
-            return box
-        remaining &= ~layer
-    return None
 
 
 def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibration, config: RimConfig,
