@@ -297,6 +297,13 @@ def compare_poses(heights: np.ndarray, first: np.ndarray, second: np.ndarray, co
         The two models' heights (`PosedModel.heights`, NaN off the model).
     config : VerifyConfig
     """
+    either = np.isfinite(first) | np.isfinite(second)
+    if not either.any():
+        return Comparison(0, 0, 0)
+    # only the two footprints count: their bounding box is cropped to (what lies outside it is background for the
+    # erosion too)
+    crop = compiled.bounding_window(either)
+    heights, first, second = heights[crop], first[crop], second[crop]
     present = np.isfinite(first), np.isfinite(second)
     if config.edge_px:
         band = [footprint & ~compiled.erode(footprint, config.edge_px) for footprint in present]
