@@ -321,7 +321,8 @@ class Locator:
                 # regrouped one's only where nothing else does
                 if found is not None and (found_accepted or estimate is None
                                           or (not regrouped and found.confidence > estimate.confidence)):
-                    estimate, accepted, explained, score = found, found_accepted, candidate.judged(grouping), found_score
+                    estimate, accepted, score = found, found_accepted, found_score
+                    explained = candidate.judged(grouping)
             if accepted and self.turnovers is not None:
                 with timer("icp"):
                     estimate = self.turn_over(state, estimate, explained, score)
@@ -422,7 +423,8 @@ class Locator:
             return other
         return found
 
-    def surely(self, found: tuple[PoseEstimate | None, bool, float], sure: bool) -> tuple[PoseEstimate | None, bool, float]:
+    def surely(self, found: tuple[PoseEstimate | None, bool, float],
+               sure: bool) -> tuple[PoseEstimate | None, bool, float]:
         """`found` (estimate, accepted, score), accepted only where sure (`VerifyConfig.sure_confidence`) if `sure`."""
         estimate, accepted, score = found
         if sure and accepted and estimate.confidence < self.config.verify.sure_confidence:
@@ -442,7 +444,8 @@ class Locator:
                               self.rough_config(wider=True))
 
     def rough_config(self, exhaustive: bool = False, wider: bool = False) -> RoughConfig:
-        """The NCC search's settings, for the exhaustive search or re-scoring `retry_refine_count` templates if asked."""
+        """The NCC search's settings: for the exhaustive search, or re-scoring `retry_refine_count` templates, if
+        asked."""
         config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
         if wider:
             config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))

@@ -1220,6 +1220,6 @@ def _parabola_offset(values: np.ndarray, r: int, c: int, axis: int) -> float:
     return float(np.clip(0.5 * (a - cc) / denominator, -0.5, 0.5))
 
 
-__all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_search",
-           "coarse_ranking", "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis", "pool", "rough_poses", "search_window",
-           "search_reach", "shifted_patches", "template_pose", "tree_search"]
+__all__ = ["Hypothesis", "RoughConfig", "SearchWindow", "TemplateIndex", "TemplateStack", "coarse_ranking",
+           "coarse_search", "distinct", "fine_search", "masked_ncc", "placement_error", "placement_hypothesis",
+           "pool", "rough_poses", "search_reach", "search_window", "shifted_patches", "template_pose", "tree_search"]
