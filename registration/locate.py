@@ -27,8 +27,8 @@ from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
-from .rim import RimConfig, rim_exclusion
-from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost
+from .rim import RimConfig, frame_in_layers, rim_exclusion
+from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
 from .verify import PosedModel, VerifyConfig, compare_poses, edge_heights, verify_pose
 
 
@@ -191,6 +191,12 @@ class ScanState:
         tops (rim, floor), and parts already dealt with.
     floor_mm : float or None
         What parts lie on: the bin's floor if a bin is given, else the scan's lowest surface.
+    rim_sought : bool
+        Whether the bin's rim is known (given, or found above the parts) or was looked for
+        below the top already (`Locator.look_for_rim`).
+    beyond : (H, W) bool ndarray or None
+        Pixels no part is segmented in, though templates are still compared with them: a
+        rim found below the top of the parts (`Locator.look_for_rim`).
     """
 
     heights: np.ndarray
@@ -199,6 +205,12 @@ class ScanState:
     camera: Camera | None
     exclude: np.ndarray
     floor_mm: float | None = None
+    rim_sought: bool = False
+    beyond: np.ndarray | None = None
+
+    def unsegmented(self) -> np.ndarray:
+        """(H, W) bool: the pixels no part is segmented in (`exclude`, and `beyond` if any)."""
+        return self.exclude if self.beyond is None else self.exclude | self.beyond
 
     def searchable(self) -> np.ndarray:
         """(H, W) bool: the pixels a template may be compared with (valid, not excluded)."""
@@ -305,8 +317,8 @@ class Locator:
         result.camera = state.camera
         for _ in range(self.config.max_candidates):
             with timer("segment"):
-                candidate = segment_topmost(state.heights, state.calibration, self.config.segment, state.exclude,
-                                            self.config.spikes.max_spike_px)
+                candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
+                                            state.unsegmented(), self.config.spikes.max_spike_px)
             if candidate is None:
                 break
             result.candidates.append(candidate)
@@ -334,6 +346,9 @@ class Locator:
                                             self.model.heights(estimate.pose, state.calibration),
                                             state.calibration, self.config, self.database)
             # -- end of the grasp
+            if not accepted:
+                with timer("segment"):
+                    self.look_for_rim(state)
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
@@ -356,7 +371,7 @@ class Locator:
         heights = remove_spikes(scan.heights, calibration.z_scale_mm, spikes).heights
         aside = oversized_tops(heights, calibration, self.config.segment, spikes.max_spike_px,
                                calibration.z_scale_mm)
-        rim, _ = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
+        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
         exclude = self.region_outside(scan) | aside | rim
         rest = np.where(exclude, np.nan, heights)
         if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:
@@ -364,13 +379,33 @@ class Locator:
             below = remove_spikes(rest, calibration.z_scale_mm, spikes)
             heights = np.where(below.spikes | below.blobs, np.nan, heights)
         camera = self.config.camera or estimate_camera(heights, calibration)
-        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights))
+        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None)
 
     def floor(self, heights: np.ndarray) -> float:
         """The bin's floor if given, else the scan's lowest surface (a low percentile of its heights)."""
         if self.config.bin is not None:
             return float(self.config.bin.floor_z_mm)
         return float(np.nanpercentile(heights, self.config.floor_percentile))
+
+    def look_for_rim(self, state: ScanState) -> None:
+        """Once per scan, where a part failed and no rim is known: a rim below the top of the parts heaped above
+        it (`rim.frame_in_layers` over `segment.wide_surfaces`), where no part is segmented from then on.
+
+        Found from the top down (`prepare`), a rim is set aside only where it is the top: in
+        most rim scenes of the larger parts parts lay above it, and its pieces, cut apart by
+        the wall's shadow, were segmented as parts (development plate rim-0007 of seeds
+        140000: four of the six candidates a scan looks at, no pick). Templates are still
+        compared with it (`ScanState.beyond`): left out of the masked NCC as well, it
+        changed the rough pose of a bracket lying by the wall (bracket seq00-0001 of seeds
+        150000: right before, no pick).
+        """
+        if state.rim_sought:
+            return
+        state.rim_sought = True
+        wide = wide_surfaces(state.heights, state.calibration, self.config.segment)
+        box = frame_in_layers(state.heights, wide, state.calibration, self.config.rim, state.floor_mm)
+        if box is not None:
+            state.beyond = box.outside(state.heights.shape, state.calibration, self.config.rim.margin_mm)
 
     def region_outside(self, scan: Scan) -> np.ndarray:
         """Pixels outside the region of interest."""

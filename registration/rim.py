@@ -11,7 +11,11 @@ is the corner of a rim. So the search is kept inside the bin:
 - otherwise, where the wide tops the segmentation set aside form a frame around the
   scene (`estimate_inner_box`: the smallest rotated rectangle round them is much larger
   than the band itself, and the band is thin), the inside of that frame, less the
-  wall's thickness measured on the band, is the bin, and what lies outside it is set aside.
+  wall's thickness measured on the band, is the bin, and what lies outside it is set aside;
+- where parts lie heaped above the rim, the top-down search stops at them and sets
+  nothing aside: once a part fails there, the wide surfaces at every height are looked
+  at, layer by layer (`frame_in_layers`), and no part is segmented outside the frame
+  found (`registration.locate.Locator.look_for_rim`).
 """
 
 from __future__ import annotations
@@ -40,8 +44,9 @@ class RimConfig:
         ...each side counting when band pixels lie along this fraction of its length.
     max_wall_mm : float
         The band is at most this thick (a wall, not a floor): set from the part's size.
-    thickness_percentile : float
-        The wall's thickness is this percentile of the band pixels' depth into the frame.
+    thickness_bins : int
+        The wall's thickness is measured at this many places along each side
+        (`wall_thickness_mm`).
     margin_mm : float
         Extra width set aside inside the walls (the rim's rounded inner edge, a pixel of blur).
     layer_mm : float
@@ -55,7 +60,7 @@ class RimConfig:
     max_fill: float = 0.5
     min_sides: int = 3
     side_share: float = 0.3
-    thickness_percentile: float = 95.0
+    thickness_bins: int = 50
 
     @classmethod
     def for_part(cls, diameter_mm: float, calibration: Calibration) -> "RimConfig":
@@ -134,17 +139,46 @@ def estimate_inner_box(band: np.ndarray, calibration: Calibration, config: RimCo
     outer = InnerBox((float(cx), float(cy)), (float(w), float(h)), float(angle))
     u, v = outer._local(points[:, 0].astype(float), points[:, 1].astype(float))
     depth_u, depth_v = w / 2 - np.abs(u), h / 2 - np.abs(v)
-    depth = np.minimum(depth_u, depth_v)
-    thickness = float(np.percentile(depth, config.thickness_percentile))
+    sides_of_band = _sides(u, v, depth_u, depth_v, w, h)
+    thickness = wall_thickness_mm(sides_of_band, config.thickness_bins)
     if thickness > config.max_wall_mm:
         return None
-    sides = sum(_side_share(along, depth_side, length, thickness) >= config.side_share
-                for along, depth_side, length in ((v[u > 0], depth_u[u > 0], h), (v[u < 0], depth_u[u < 0], h),
-                                                  (u[v > 0], depth_v[v > 0], w), (u[v < 0], depth_v[v < 0], w)))
+    sides = sum(_side_share(along, depth_side, length, thickness, config.thickness_bins) >= config.side_share
+                for along, depth_side, length in sides_of_band)
     if sides < config.min_sides:
         return None
     inner = (float(w) - 2 * thickness, float(h) - 2 * thickness)
     return InnerBox((float(cx), float(cy)), inner, float(angle))
+
+
+def _sides(u, v, depth_u, depth_v, w: float, h: float) -> list:
+    """The band's pixels by the side of the rectangle they are nearest: (position along it, depth in from it,
+    its length) for each of the four."""
+    nearer_u = depth_u <= depth_v
+    return [(v[on], depth_u[on], h) for on in (nearer_u & (u > 0), nearer_u & (u <= 0))] + \
+           [(u[on], depth_v[on], w) for on in (~nearer_u & (v > 0), ~nearer_u & (v <= 0))]
+
+
+def wall_thickness_mm(sides: list, bins: int) -> float:
+    """The wall's thickness: at each of `bins` places along a side, how deep the band reaches in from it; the
+    median over the places where it is, the largest of the four sides'.
+
+    A part lying against the wall at the rim's height joins the band there (development
+    bracket sequences of seeds 170000: a bracket standing by the wall): a percentile of
+    the depths of all the band's pixels read the 4 mm wall as 12 mm, and the bin as 16 mm
+    too small. It reaches deeper at a few places only. The wall's inner edge is lost on
+    some sides (2.5 mm of a 4 mm wall seen, 3.5 mm on the other side of the same bin): the
+    largest side counts.
+    """
+    thickness = 0.0
+    for along, depth, length in sides:
+        if len(along) == 0:
+            continue
+        place = np.clip(((along + length / 2) / length * bins).astype(int), 0, bins - 1)
+        reach = np.zeros(bins)
+        np.maximum.at(reach, place, depth)
+        thickness = max(thickness, float(np.median(reach[np.bincount(place, minlength=bins) > 0])))
+    return thickness
 
 
 def _side_share(along: np.ndarray, depth: np.ndarray, length: float, thickness: float, bins: int = 50) -> float:
@@ -164,6 +198,26 @@ def top_layer(heights: np.ndarray, aside: np.ndarray, depth_mm: float, percentil
         else np.inf
     with np.errstate(invalid="ignore"):
         return aside & (heights > top - depth_mm)
+
+
+def frame_in_layers(heights: np.ndarray, wide: np.ndarray, calibration: Calibration, config: RimConfig,
+                    floor_mm: float) -> InnerBox | None:
+    """The bin whose rim is one layer of the wide surfaces `wide` (`segment.wide_surfaces`), or None.
+
+    Layer by layer from the top down (each `layer_mm` deep, as `top_layer` takes them), the
+    first whose pixels make a frame round the scene (`estimate_inner_box`) is the rim. The
+    floor (within `layer_mm` of `floor_mm`) is never one: seen round a heap in the middle of
+    the bin, it can make a frame too.
+    """
+    with np.errstate(invalid="ignore"):
+        remaining = wide & (heights > floor_mm + config.layer_mm)
+    while remaining.any():
+        layer = top_layer(heights, remaining, config.layer_mm)
+        box = estimate_inner_box(layer, calibration, config)
+        if box is not None:
+            return box
+        remaining &= ~layer
+    return None
 
 
 def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibration, config: RimConfig,

@@ -248,6 +248,19 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
     return aside
 
 
+def wide_surfaces(heights: np.ndarray, calibration: Calibration, config: SegmentConfig) -> np.ndarray:
+    """(H, W) bool: every surface of the scan, at any height, wider than any part's top (`max_top_extent_mm`).
+
+    `oversized_tops` looks from the top down and stops at the first top narrow enough to
+    be a part's; where parts lie heaped above a bin's rim, the rim lies below that top
+    and is found here (`rim.frame_in_layers`).
+    """
+    labels = label_regions(heights, np.isfinite(heights), config.edge_jump_mm)
+    regions = Regions(labels)
+    return in_labels(labels, [label for label in regions
+                              if regions.wider_than(label, calibration, config.max_top_extent_mm)])
+
+
 def cut_below(heights: np.ndarray, top_mm: float, depth_mm: float) -> np.ndarray:
     """(H, W) bool: valid pixels within `depth_mm` of the top."""
     return np.isfinite(heights) & (heights > top_mm - depth_mm)
@@ -563,4 +576,5 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
-           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "regroup", "segment_topmost"]
+           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "regroup", "segment_topmost",
+           "wide_surfaces"]

@@ -376,3 +376,30 @@ def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguo
     found = [ambiguous, shadowed, free]          # top down, as found
     assert sorted(found, key=locator.rank) == [free, shadowed, ambiguous]
     assert sorted([ambiguous, shadowed], key=locator.rank)[0] is shadowed
+
+
+def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
+    # a bolt lying 8 mm above a 12 mm rim: the top-down search finds no rim; once a part fails, the rim is found
+    # layer by layer and no part is segmented on it (plate rim-0002 of seeds 160000: five of six candidates were
+    # its pieces); templates are still compared with it, or the rough pose of a part by the wall changes
+    # (bracket seq00-0001 of seeds 150000: right before, no pick)
+    from scanner.parts import bundled_bolt
+
+    from poses import lying_pose
+
+    bolt = bundled_bolt()
+    bin = Bin((50.0, 50.0), (84.0, 80.0), 10.0, 12.0, 4.0)
+    poses = np.array([lying_pose(bolt.mesh, 45.0, 50.0, 30.0, floor=bin.rim_z_mm + 8.0)])
+    scene = scan_pile(bolt, poses, SceneConfig(bin=bin, bin_walls=True), np.random.default_rng(3), name="rim")
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=10.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    assert not state.rim_sought and state.beyond is None
+    searchable = state.searchable()
+    locator.look_for_rim(state)
+    rim = np.isfinite(state.heights) & (np.abs(state.heights - bin.rim_z_mm) < 0.5)
+    bolt_pixels = np.isfinite(state.heights) & (state.heights > bin.rim_z_mm + 8.5)
+    assert state.rim_sought and rim.sum() > 500 and bolt_pixels.sum() > 50
+    assert state.unsegmented()[rim].mean() > 0.99 and not state.unsegmented()[bolt_pixels].any()
+    np.testing.assert_array_equal(state.searchable(), searchable)
