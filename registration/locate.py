@@ -335,6 +335,12 @@ class Locator:
                                           or (not regrouped and found.confidence > estimate.confidence)):
                     estimate, accepted, score = found, found_accepted, found_score
                     explained = candidate.judged(grouping)
+            if not accepted and estimate is not None and self.turnovers is not None \
+                    and estimate.confidence >= self.config.verify.min_confidence:
+                with timer("icp"):
+                    turned = self.turned_instead(state, estimate, explained)
+                if turned is not None:
+                    estimate, accepted, score = turned
             if accepted and self.turnovers is not None:
                 with timer("icp"):
                     estimate = self.turn_over(state, estimate, explained, score)
@@ -610,6 +616,27 @@ class Locator:
             mssd(refined.pose, best.pose, self.check_points, self.database.mesh_symmetry) > self.config.ambiguity_mm
             and self.told_apart(state, verdict, other) != 1
             for refined, other in rivals + ([] if settled is None else [settled]))
+        return best
+
+    def turned_instead(self, state: ScanState, estimate: PoseEstimate,
+                       grouping: np.ndarray) -> tuple[PoseEstimate, bool, float] | None:
+        """A refused pose that the scan mostly agrees with, turned over (`turned_over`): the turnover the scan
+        agrees with surely (`VerifyConfig.sure_confidence`) and explains best, as (estimate, True, score); None if
+        there is none.
+
+        NCC ranks views by the face they show, and the best view of a bracket's leg may put
+        its other leg on the wrong edge, over another part: refused as covered, though the
+        scan agreed with 95 % of it, while the true pose (its other leg standing up at the
+        far edge, a sliver segmented apart) was never among the hypotheses (development
+        bracket seq00-0004 of seeds 160000: no pick, a free bracket left in the bin).
+        """
+        best = None
+        for refined, verdict in self.turned_over(state, estimate.pose, self.verdict(state, estimate.pose)):
+            if verdict.confidence < self.config.verify.sure_confidence:
+                continue
+            score = explanation_score(verdict, grouping)
+            if best is None or score > best[2]:
+                best = (self.replaced(estimate, refined, verdict), True, score)
         return best
 
     def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:

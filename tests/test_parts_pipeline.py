@@ -340,6 +340,37 @@ def test_a_bracket_picked_with_its_long_leg_folded_under_is_turned_over_to_the_l
     assert not picked.ambiguous
 
 
+def test_a_refused_pose_the_scan_mostly_agrees_with_is_turned_over_to_the_pose_it_shows(
+        bracket, bracket_locator_60deg):
+    # NCC ranks views by the face they show: the best view of a bracket's leg may put its other leg on the wrong
+    # edge, where the scan refutes it, while the true pose is among no hypothesis (development bracket seq00-0004
+    # of seeds 160000: the best pose refused as covered, 95 % of it agreeing, no pick, a free bracket left)
+    from registration.locate import turned_about
+    from registration.pose import PoseEstimate
+
+    locator = bracket_locator_60deg
+    truth = lying_flat(bracket.mesh)     # on its long leg, the short leg standing at one edge
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(1), name="bracket")
+    state = locator.prepare(scene.scan)
+    seen = locator.verdict(state, truth)
+    centre = locator.seen_centre(state, truth, seen.agree)
+    refuted = []
+    for turn in locator.turnovers:
+        wrong = locator.seated(state, turned_about(truth, turn, centre))
+        verdict = locator.verdict(state, wrong)
+        # refused by what the scan shows (seen through, or covered), not by the floor
+        if not verdict.accepted and verdict.confidence >= locator.config.verify.min_confidence \
+                and verdict.sunk_mm == 0.0:
+            refuted.append((wrong, verdict))
+    assert refuted
+    for wrong, verdict in refuted:
+        assert mssd(wrong, truth, bracket.mesh.vertices, bracket.symmetry) > 20.0
+        found = locator.turned_instead(state, PoseEstimate(wrong, wrong, 1.0, 1.0, 0.0, verdict.confidence, 0),
+                                       seen.agree)
+        assert found is not None and found[1]
+        assert mssd(found[0].pose, truth, bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
+
+
 def test_a_wider_search_on_retry_adds_to_the_first_and_does_not_replace_it(channel_database_10deg):
     # re-scoring 64 templates instead of 16 changes which six distinct hypotheses are refined: a bracket whose
     # alternative grouping the first search fitted right (0.41 mm) was fitted 1.25 mm off by the wider one alone,
