@@ -45,8 +45,8 @@ class RimConfig:
     max_wall_mm : float
         The band is at most this thick (a wall, not a floor): set from the part's size.
     thickness_bins : int
-        The wall's thickness is measured at this many places along each side
-        (`wall_thickness_mm`).
+        Each side is looked at in this many places: how thick the wall is there
+        (`wall_thickness_mm`), and whether the band runs along it (`side_share`).
     margin_mm : float
         Extra width set aside inside the walls (the rim's rounded inner edge, a pixel of blur).
     layer_mm : float
