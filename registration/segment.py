@@ -575,6 +575,6 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
     return math.hypot((r1 - r0) * calibration.y_pitch_mm, (c1 - c0) * calibration.x_pitch_mm)
 
 
-__all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge", "continuous_components",
-           "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops", "regroup", "segment_topmost",
-           "wide_surfaces"]
+__all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge",
+           "continuous_components", "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops",
+           "regroup", "segment_topmost", "wide_surfaces"]
