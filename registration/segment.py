@@ -236,26 +236,27 @@ def oversized_tops(heights: np.ndarray, calibration: Calibration, config: Segmen
     while np.isfinite(rest).sum() > max_spike_px:
         top = lower_virtual_plane(rest, max_spike_px, step_mm)
         band = np.isfinite(rest) & (rest > top - config.top_band_mm)
-        labels = label_regions(rest, band, config.edge_jump_mm)
-        regions = Regions(labels)
-        wide = [label for label in regions if regions.wider_than(label, calibration, config.max_top_extent_mm)]
-        if not wide:
+        wide = wide_surfaces(rest, calibration, config, band)
+        if not wide.any():
             break
         # the outline that edge dilation took from it goes too: a ring of floor left round a part makes edges
-        found = reclaim_edges(in_labels(labels, wide), rest, config.edge_jump_mm)
+        found = reclaim_edges(wide, rest, config.edge_jump_mm)
         aside |= found
         rest[found] = np.nan
     return aside
 
 
-def wide_surfaces(heights: np.ndarray, calibration: Calibration, config: SegmentConfig) -> np.ndarray:
-    """(H, W) bool: every surface of the scan, at any height, wider than any part's top (`max_top_extent_mm`).
+def wide_surfaces(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
+                  within: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: every surface of the scan (split at depth edges), of the pixels `within` (default: every
+    valid pixel), wider than any part's top (`max_top_extent_mm`).
 
-    `oversized_tops` looks from the top down and stops at the first top narrow enough to
-    be a part's; where parts lie heaped above a bin's rim, the rim lies below that top
-    and is found here (`rim.frame_in_layers`).
+    `oversized_tops` looks at the band below the top, from the top down, and stops at the
+    first top narrow enough to be a part's; where parts lie heaped above a bin's rim, the
+    rim lies below that top and is found among the surfaces of every height
+    (`rim.frame_in_layers`).
     """
-    labels = label_regions(heights, np.isfinite(heights), config.edge_jump_mm)
+    labels = label_regions(heights, np.isfinite(heights) if within is None else within, config.edge_jump_mm)
     regions = Regions(labels)
     return in_labels(labels, [label for label in regions
                               if regions.wider_than(label, calibration, config.max_top_extent_mm)])
