@@ -303,10 +303,12 @@ class Locator:
             if self.config.check_ambiguity and not database.symmetry.continuous else None
         self.middle = np.asarray(mesh.bounds, float).mean(axis=0)
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
-        # a flat face up leaves the turn about the vertical to its outline, within the sampling's half step
-        # (not for a part sampled as round: its turn about its axis is `best_spin`'s)
+        # a flat face up leaves the turn about the vertical to its outline, within a whole sampling step: NCC tells
+        # a flat face's neighbouring turns apart poorly, and its rough pose may be the neighbouring template's
+        # (development channel standing-0002 of seeds 180000: 8.2 deg off at a 7.5 deg step). Not for a part
+        # sampled as round: its turn about its axis is `best_spin`'s
         step = float(database.header.get("sampling", {}).get("step_deg", 5.0))
-        self.outline_turn_deg = 0.0 if database.symmetry.continuous else step / 2
+        self.outline_turn_deg = 0.0 if database.symmetry.continuous else step
 
     def locate(self, scan: Scan) -> LocateResult:
         """Find the parts to pick in `scan`, best first (see the module's description)."""

@@ -247,6 +247,26 @@ def bracket_locator_60deg(bracket):
     return Locator(database)
 
 
+def test_a_standing_part_s_flat_top_turned_by_most_of_a_sampling_step_is_turned_back_by_its_outline(channel_locator):
+    # a channel standing on its end shows its U-shaped end face alone: ICP cannot observe the turn about the
+    # vertical, and NCC's rough pose may be a whole sampling step off in that turn (development channel
+    # standing-0002 of seeds 180000: 8.2 deg at a 7.5 deg step, left 1.6 mm off where the outline was turned
+    # within half a step only); the outline is turned within a whole step
+    channel, locator = channel_locator
+    step = locator.database.header["sampling"]["step_deg"]
+    truth = lying_flat(channel.mesh, rotation=Rotation.from_euler("y", -90.0, degrees=True).as_matrix())
+    scene = scan_pile(channel, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(4), name="channel")
+    state = locator.prepare(scene.scan)
+    centre = truth[:3, :3] @ locator.middle + truth[:3, 3]
+    turn = Rotation.from_euler("z", 0.8 * step, degrees=True).as_matrix()
+    start = np.eye(4)
+    start[:3, :3] = turn @ truth[:3, :3]
+    start[:3, 3] = centre + turn @ (truth[:3, 3] - centre)
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    assert refined.unobserved == 2                    # the end face pins down neither horizontal direction
+    assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
 def test_the_turnovers_of_a_turnover_hold_the_pose_it_came_from(channel_locator):
     # a channel on its side picked 2 deg off upright (development standing-0007: ICP left it 1 mm off) was told
     # apart from its turnover, upright, by the tilt alone, and replaced by it unflagged, 19 mm off; the pick turned
