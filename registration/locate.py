@@ -436,25 +436,37 @@ class Locator:
         35-64 mm off with confidence 0.80-0.94 (development seeds). `sure`: every pose
         found must be sure so (the regrouped grouping, `Candidate.regrouped`).
 
+        A pose accepted though it explains less of the candidate than the depth check asks
+        of its own footprint (`explanation_score` below `VerifyConfig.min_confidence`) is
+        searched wider too, and a pose found so is taken where the scan shows it rather than
+        the first (`shows_rather`): a U-channel on its back was taken for one on its side,
+        the top of that side fitting its web and leaving its two walls unexplained
+        (development channel seq00-0001 of seeds 180000: 24 mm off at 0.96; the right pose,
+        accepted and explaining more, was among the 64 templates). A higher
+        `explanation_score` alone is not enough: of two poses a few degrees apart it is
+        noise (development nut sequence of seeds 170000: right poses replaced by poses
+        6 deg off).
+
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
         the better of the two kept.
         """
-        # one coarse ranking for both searches where a wider one may follow (the exhaustive search's: the tree's
-        # descent depends on how many templates it is asked for)
+        # one coarse ranking for both searches, as a wider one may follow (the exhaustive search's, the same whatever
+        # number of templates it is cut at; the tree's descent depends on how many it is asked for)
         exhaustive = self.config.rough.search != "tree"
         with timer("ncc"):
-            ranking = self.ranking(state, grouping) if wider and exhaustive else None
+            ranking = self.ranking(state, grouping) if exhaustive else None
             hypotheses = self.rough(state, grouping, ranking=ranking)
         with timer("icp"):
             found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
         tried = {h.template for h in hypotheses}
-        if wider and not found[1]:
+        unexplained = found[1] and found[2] < self.config.verify.min_confidence
+        if (wider and not found[1]) or unexplained:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
             with timer("icp"):
-                other = self.surely(self.refine_and_verify(state, candidate, more, grouping), True)
-            if other[1]:
+                other = self.surely(self.refine_and_verify(state, candidate, more, grouping), sure or not found[1])
+            if other[1] and (not found[1] or self.shows_rather(state, found[0], other[0])):
                 return other
         if self.index.tree is None or (found[1] and found[0].confidence >= self.config.verify.sure_confidence):
             return found
@@ -647,6 +659,10 @@ class Locator:
         centre = self.seen_centre(state, pose, verdict.agree)
         return [found for turn in self.turnovers
                 if (found := self.settle(state, self.seated(state, turned_about(pose, turn, centre))))]
+
+    def shows_rather(self, state: ScanState, first: PoseEstimate, second: PoseEstimate) -> bool:
+        """Whether the scan shows `second` rather than `first` where the two differ (`told_apart`)."""
+        return self.told_apart(state, self.verdict(state, first.pose), self.verdict(state, second.pose)) == 2
 
     def told_apart(self, state: ScanState, first, second) -> int:
         """Which of two verdicts' poses the scan shows where they differ (`verify.compare_poses`): 1 or 2 where it
