@@ -445,7 +445,12 @@ class Locator:
         accepted and explaining more, was among the 64 templates). A higher
         `explanation_score` alone is not enough: of two poses a few degrees apart it is
         noise (development nut sequence of seeds 170000: right poses replaced by poses
-        6 deg off).
+        6 deg off). Not for a part sampled as round, whose views differ only in where its
+        axis points: a bolt's segment often holds a neighbour's pixels, and searching those
+        wider took a third more time and changed no first pick of the bolt's 240 piles or
+        of the round zoo parts' reports. Nor only where the pose is not sure: a channel at
+        90 deg, accepted at 1.00, was searched wider no more (development rim-0008 of
+        seeds 160000).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
@@ -460,7 +465,7 @@ class Locator:
         with timer("icp"):
             found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
         tried = {h.template for h in hypotheses}
-        unexplained = found[1] and found[2] < self.config.verify.min_confidence
+        unexplained = found[1] and not self.symmetry.continuous and found[2] < self.config.verify.min_confidence
         if (wider and not found[1]) or unexplained:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
