@@ -448,9 +448,9 @@ class Locator:
         6 deg off). Not for a part sampled as round, whose views differ only in where its
         axis points: a bolt's segment often holds a neighbour's pixels, and searching those
         wider took a third more time and changed no first pick of the bolt's 240 piles or
-        of the round zoo parts' reports. Nor only where the pose is not sure: a channel at
-        90 deg, accepted at 1.00, was searched wider no more (development rim-0008 of
-        seeds 160000).
+        of the round zoo parts' reports. Sure poses are searched so too: where only poses
+        not sure were, a channel at 90 deg accepted at 1.00 was left so (development
+        rim-0008 of seeds 160000).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
