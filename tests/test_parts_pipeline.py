@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -78,18 +76,12 @@ def test_a_hypothesis_that_leaves_the_segmented_part_unexplained_ranks_lower(bra
 
 # (the channel's first pile was a known miss until a turnover turned about the middle of the part's extent:
 # its topmost channel, on its side, was picked turned half over, and is now flagged ambiguous and left for another)
-@functools.lru_cache(maxsize=None)
-def zoo_database(name: str):
-    """The suite's database of a zoo part (`STEP_DEG`), built once for the tests that share it."""
-    return build_database(zoo_part(name).mesh, Calibration(), DatabaseConfig(step_deg=STEP_DEG[name]), part_name=name)
-
-
 @pytest.mark.parametrize("name", list(STEP_DEG))
 def test_every_zoo_part_round_trips_simulate_build_db_locate(name):
     part = zoo_part(name)
     calibration = Calibration()
     config = SceneConfig(parts=4, bin=SMALL_BIN, sensor=SENSOR, calibration=calibration)
-    database = zoo_database(name)
+    database = build_database(part.mesh, calibration, DatabaseConfig(step_deg=STEP_DEG[name]), part_name=name)
     locator = Locator(database)
     right = 0
     for scene in simulate_piles(2, seed=300, config=config, part=part):
@@ -275,7 +267,7 @@ def test_a_standing_part_s_flat_top_turned_by_most_of_a_sampling_step_is_turned_
     assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
 
-def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wider():
+def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wider(channel_database_10deg):
     # development channel seq00-0001 of seeds 180000: a channel on its back, lying on another part, was taken for
     # one on its side, the outer face of its upper wall laid on the web and the two walls beside left unexplained
     # (24 mm off, accepted at 0.96); the right pose, accepted and explaining more, was among the wider search's
@@ -284,7 +276,7 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     from registration.rough import Hypothesis
     from registration.segment import Candidate
 
-    channel = zoo_part("channel")
+    channel, database = channel_database_10deg
     below = lying_flat(channel.mesh, rotation=Rotation.from_euler("y", -90.0, degrees=True).as_matrix())
     truth = resting_on(channel.mesh, below, lying_flat(channel.mesh))      # on its back, on a channel standing
     scene = scan_pile(channel, np.stack([below, truth]), SceneConfig(bin=SMALL_BIN), np.random.default_rng(4),
@@ -300,7 +292,7 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
         def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None):
             return super().rough(state, grouping, exhaustive, wider, ranking) if wider else [first]
 
-    located = FirstOnItsSide(zoo_database("channel"))   # its wider search holds a template 6 deg from the truth
+    located = FirstOnItsSide(database)
     state = located.prepare(scene.scan)
     whole = located.verdict(state, truth).agree                             # the web and both walls
     candidate = Candidate(whole, 1, web, (slice(None), slice(None)))
