@@ -26,8 +26,23 @@ def in_checkout(command: str) -> str:
     return command.replace(f"{ROOT}/", "")
 
 
+def pinned_versions() -> str:
+    """The installed versions of the libraries constraints.txt pins (those the figures depend on)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    names = [line.split("==")[0] for line in (ROOT / "constraints.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    found = []
+    for name in names:
+        try:
+            found.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            found.append(f"{name} (not installed)")
+    return ", ".join(found)
+
+
 def machine_line() -> str:
-    """One line naming the machine: CPU model, cores, memory, Python."""
+    """One line naming the machine (CPU model, cores, memory, Python) and the pinned libraries' versions."""
     cpu = cpu_model()
     memory = ""
     try:
@@ -35,7 +50,8 @@ def machine_line() -> str:
         memory = f", {kib / 2**20:.0f} GiB"
     except (OSError, ValueError, IndexError):
         pass
-    return f"Machine: {cpu}, {os.cpu_count()} cores{memory}, Python {platform.python_version()}."
+    return (f"Machine: {cpu}, {os.cpu_count()} cores{memory}, Python {platform.python_version()}; "
+            f"{pinned_versions()}.")
 
 
 def write_report(path: str | Path, title: str, sections: list[str], command: str) -> Path:

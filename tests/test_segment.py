@@ -17,6 +17,7 @@ from scanner.calibration import Calibration
 from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
+from scanner.spikes import remove_spikes
 
 from helpers import random_heights
 from poses import FLOOR_MM, lying_flat, lying_pose, resting_on
@@ -573,9 +574,11 @@ def test_segment_topmost_leaves_out_the_floor_between_the_parts_of_a_sparse_pile
     # five bolts, three standing: the cut lies below the floor, and the parts' shadows cut the floor into
     # pieces, one of which algorithm 2 joined to the highest bolt before the labels running past the window
     # were left out
+    # (spikes removed first, as the pipeline does: with MuJoCo 4.2's pile a spike beside it was the highest point)
     scene = next(simulate_piles(1, seed=15020, config=SceneConfig(parts=5), part=bolt))
     parts = (scene.virtual.hit_id >= 0) & (scene.virtual.hit_id < len(scene.poses))
-    candidate = segment_topmost(scene.scan.heights, scene.scan.calibration, segment_config)
+    heights = remove_spikes(scene.scan.heights, scene.scan.calibration.z_scale_mm).heights
+    candidate = segment_topmost(heights, scene.scan.calibration, segment_config)
     assert candidate.mask.sum() > segment_config.fragment_area_px
     assert (candidate.mask & ~parts).sum() <= 0.02 * candidate.mask.sum()
 
