@@ -264,7 +264,13 @@ def explanation_score(verdict, grouping: np.ndarray) -> float:
     """How well a posed model explains the scan: agreement less contradictions, the scan below the model and
     the pixels of the segmented part (`grouping`) it leaves unexplained (a bracket flipped end for end puts its
     hole where the scan shows its plate)."""
-    return verdict.confidence - verdict.violated - unexplained_share(grouping, verdict)
+    return agreement(verdict) - unexplained_share(grouping, verdict)
+
+
+def agreement(verdict) -> float:
+    """How well the scan agrees with a posed model on its own footprint: its confidence less the share it
+    contradicts (seen through it, or below where it rests)."""
+    return verdict.confidence - verdict.violated
 
 
 def unexplained_share(grouping: np.ndarray, verdict) -> float:
@@ -709,12 +715,24 @@ class Locator:
 
     def settle(self, state: ScanState, pose: np.ndarray):
         """`pose` refined and verified: (the refinement, its verdict), or None if the scan refutes it or shows too
-        little of it."""
+        little of it.
+
+        Where the scan agrees with `pose` itself better than with its refinement (its
+        confidence less what it contradicts, `agreement`), `pose` is kept: the poses settled
+        here (a pick, its turnovers) start close, and ICP on a flat face holds its turn and
+        slide by the outline alone. A plate's turnover that landed 0.4 mm from the truth at
+        0.98 was refined 4 mm away (1.8 mm once laid on its outline) and refused, and the
+        pick, the plate upside down at 0.95, was kept (development plate pile-0001 of seeds
+        400000).
+        """
         points = self.source_points(state, pose)
         if len(points) < MIN_SOURCE_POINTS:
             return None
         refined = self.refine(state, points, pose)
         verdict = self.verdict(state, refined.pose)
+        given = self.verdict(state, pose)
+        if given.accepted and (not verdict.accepted or agreement(given) > agreement(verdict)):
+            refined.pose, verdict = pose.copy(), given
         if not verdict.accepted:
             return None
         return refined, verdict

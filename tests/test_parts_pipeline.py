@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from database.build import DatabaseConfig, build_database
-from registration.locate import Locator, explanation_score, unexplained_share
+from registration.locate import LocateConfig, Locator, explanation_score, unexplained_share
 from registration.match import match_pick
 from registration.metrics import mssd, rotation_error_deg
 from registration.verify import PosedModel, VerifyConfig, verify_pose
@@ -265,6 +267,29 @@ def test_a_standing_part_s_flat_top_turned_by_most_of_a_sampling_step_is_turned_
     refined = locator.refine(state, locator.source_points(state, start), start)
     assert refined.unobserved == 2                    # the end face pins down neither horizontal direction
     assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_pose_the_scan_agrees_with_better_than_with_its_refinement_is_settled_where_it_is():
+    # a plate lying flat shows ICP one face and its outline, whose slide and turn ICP on the scan's points let
+    # drift: from the truth it moved 1.8 mm (0.95 against 0.99 at the truth). Its turnover, which had landed
+    # 0.4 mm from the truth, was refused so, and the pick, the plate upside down, was kept (development plate
+    # pile-0001 of seeds 400000, simulated here as the benchmark does)
+    plate = zoo_part("plate")
+    config = SceneConfig(parts=10, sensor=SENSOR)
+    config = replace(config, bin=Bin.for_field_of_view(config.calibration.extent_mm, wall_height_mm=12.0))
+    scene = next(simulate_piles(1, seed=410001, config=config, part=plate))
+    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
+    # ICP's and the outline's reach as at build-db's 9 deg step for the plate, not the coarse database's
+    locate_config = LocateConfig.for_database(database)
+    locator = Locator(database, replace(locate_config, refine=replace(locate_config.refine, max_turn_deg=27.0)))
+    locator.outline_turn_deg = 9.0
+    state = locator.prepare(scene.scan)
+    truth = np.asarray(scene.truth["instances"][9]["pose"])
+    at_truth = locator.verdict(state, truth)
+    assert at_truth.accepted and at_truth.confidence > 0.98
+    settled, verdict = locator.settle(state, truth)
+    assert mssd(settled.pose, truth, plate.mesh.vertices, plate.symmetry) < 0.1
+    assert verdict.confidence >= at_truth.confidence
 
 
 def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wider(channel_database_10deg):
