@@ -718,7 +718,8 @@ class Locator:
         little of it.
 
         Where the scan agrees with `pose` itself better than with its refinement (its
-        confidence less what it contradicts, `agreement`), `pose` is kept: the poses settled
+        confidence less what it contradicts, `agreement`), `pose` is kept (with the
+        refinement's fitness and residual, which `replaced` carries on): the poses settled
         here (a pick, its turnovers) start close, and ICP on a flat face holds its turn and
         slide by the outline alone. A plate's turnover that landed 0.4 mm from the truth at
         0.98 was refined 4 mm away (1.8 mm once laid on its outline) and refused, and the
