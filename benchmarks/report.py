@@ -26,18 +26,20 @@ def in_checkout(command: str) -> str:
     return command.replace(f"{ROOT}/", "")
 
 
-def pinned_versions() -> str:
-    """The installed versions of the libraries constraints.txt pins (those the figures depend on)."""
+def pinned_versions(constraints: Path = ROOT / "constraints.txt") -> str:
+    """The installed versions of the libraries `constraints` pins (those the figures depend on); a version other
+    than the pinned one is marked, as a report made with it does not compare scan for scan."""
     from importlib.metadata import PackageNotFoundError, version
 
-    names = [line.split("==")[0] for line in (ROOT / "constraints.txt").read_text().splitlines()
-             if line.strip() and not line.startswith("#")]
+    pins = [line.split("==") for line in constraints.read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
     found = []
-    for name in names:
+    for name, pinned in pins:
         try:
-            found.append(f"{name} {version(name)}")
+            installed = version(name)
         except PackageNotFoundError:
-            found.append(f"{name} (not installed)")
+            installed = "not installed"
+        found.append(f"{name} {installed}" + ("" if installed == pinned else f" (NOT the pinned {pinned})"))
     return ", ".join(found)
 
 
