@@ -620,14 +620,12 @@ class Locator:
         `ambiguity_mm` (least over its symmetries, at the farthest vertex), makes the pick
         ambiguous.
         """
-        best, verdict = estimate, None
+        best, verdict = estimate, self.verdict(state, estimate.pose)
         # the pick refined once more, as each turned-over pose is: a turnover that only had a second refinement
         # would otherwise seem to explain the scan better than the pick it came from
-        settled = self.settle(state, estimate.pose)
+        settled = self.settle(state, estimate.pose, verdict)
         if settled is not None and explanation_score(settled[1], grouping) > score:
             best, verdict = self.replaced(estimate, *settled), settled[1]
-        if verdict is None:
-            verdict = self.verdict(state, estimate.pose)
         rivals, turned = self.turned_over(state, best.pose, verdict), False
         for refined, other in rivals:
             if self.told_apart(state, verdict, other) == 2:
@@ -713,9 +711,9 @@ class Locator:
         seated[2, 3] += float(np.median(state.heights[seen] - model[seen]))
         return seated
 
-    def settle(self, state: ScanState, pose: np.ndarray):
+    def settle(self, state: ScanState, pose: np.ndarray, given=None):
         """`pose` refined and verified: (the refinement, its verdict), or None if the scan refutes it or shows too
-        little of it.
+        little of it. `given`: the verdict of `pose` itself, if already at hand.
 
         Where the scan agrees with `pose` itself better than with its refinement (its
         confidence less what it contradicts, `agreement`), `pose` is kept (with the
@@ -731,7 +729,7 @@ class Locator:
             return None
         refined = self.refine(state, points, pose)
         verdict = self.verdict(state, refined.pose)
-        given = self.verdict(state, pose)
+        given = self.verdict(state, pose) if given is None else given
         if given.accepted and (not verdict.accepted or agreement(given) > agreement(verdict)):
             refined.pose, verdict = pose.copy(), given
         if not verdict.accepted:
