@@ -26,15 +26,22 @@ def in_checkout(command: str) -> str:
     return command.replace(f"{ROOT}/", "")
 
 
-def pinned_versions(constraints: Path = ROOT / "constraints.txt") -> str:
+CONSTRAINTS = ROOT / "constraints.txt"
+
+
+def pins(constraints: Path = CONSTRAINTS) -> list[tuple[str, str]]:
+    """The (name, version) pairs a constraints file pins, one ``name==version`` a line ('#' starts a comment)."""
+    return [tuple(line.split("==")) for line in constraints.read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
+
+
+def pinned_versions(constraints: Path = CONSTRAINTS) -> str:
     """The installed versions of the libraries `constraints` pins (those the figures depend on); a version other
     than the pinned one is marked, as a report made with it does not compare scan for scan."""
     from importlib.metadata import PackageNotFoundError, version
 
-    pins = [line.split("==") for line in constraints.read_text().splitlines()
-            if line.strip() and not line.startswith("#")]
     found = []
-    for name, pinned in pins:
+    for name, pinned in pins(constraints):
         try:
             installed = version(name)
         except PackageNotFoundError:

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from importlib.metadata import version
 
-from benchmarks.report import ROOT, machine_line, pinned_versions
+from benchmarks.report import machine_line, pinned_versions, pins
 
 
 def test_the_machine_line_names_every_pinned_library():
-    pinned = [line.split("==")[0] for line in (ROOT / "constraints.txt").read_text().splitlines()
-              if line.strip() and not line.startswith("#")]
+    pinned = [name for name, _ in pins()]
     line = machine_line()
     assert "mujoco" in pinned and "numpy" in pinned
     for name in pinned:
