@@ -62,6 +62,14 @@ def evaluate_set(name: str, count: int, seed: int, step: float, verbose: bool = 
     return {"set": name, "rows": rows}
 
 
+def set_seed(seed: int, name: str) -> int:
+    """The first seed of scene set `name`: by its place in `SCENE_SETS`, so that `--sets rim` gives the rim scenes
+    of the full run."""
+    if name not in SCENE_SETS:
+        raise SystemExit(f"unknown scene set {name!r}; the sets are {', '.join(SCENE_SETS)}")
+    return seed + 1000 * list(SCENE_SETS).index(name)
+
+
 def summarize(rows: list[dict]) -> dict:
     n = len(rows)
     picked = [r for r in rows if r["status"] == "ok"]
@@ -113,8 +121,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-report", action="store_true", help="print only, write no report")
     args = parser.parse_args(argv)
     results = []
-    for k, name in enumerate(args.sets.split(",")):
-        results.append(evaluate_set(name, args.count, args.seed + 1000 * k, args.step, args.verbose))
+    for name in args.sets.split(","):
+        results.append(evaluate_set(name, args.count, set_seed(args.seed, name), args.step, args.verbose))
         print(table(results[-1:]).splitlines()[-2], flush=True)
     text = table(results)
     print(text)
