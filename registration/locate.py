@@ -587,12 +587,22 @@ class Locator:
                  & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
 
-    def rank(self, pick: PoseEstimate) -> tuple[bool, bool]:
+    def rank(self, pick: PoseEstimate) -> tuple[bool, bool, float]:
         """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
-        doubtful, one whose pose the scan shows comes before an `ambiguous` one. A pose that may be the other of
-        two is wrong half the time, a part perhaps covered by a few percent of its footprint is mostly free
-        (development seeds 140000 and 150000: four channel scans whose only unambiguous picks were doubtful)."""
-        return self.doubtful(pick), pick.ambiguous
+        doubtful, one whose pose the scan shows comes before an `ambiguous` one, and then the one the scan shows
+        covered over less of its footprint.
+
+        A pose that may be the other of two is wrong half the time, a part perhaps covered
+        by a few percent of its footprint is mostly free (development seeds 140000 and
+        150000: four channel scans whose only unambiguous picks were doubtful). Covered is
+        seen; shadowed is only possible: a free bolt beside a higher neighbour or the bin's
+        wall is shadowed over a few percent with nothing on it, and top down, the first of
+        the doubtful picks was a bolt something lay on in four of the bolt's 240 piles
+        (development seeds 50000: rim-0009 covered 1.9 % against a free bolt's 0.0 %, 4.5 %
+        shadowed).
+        """
+        doubtful = self.doubtful(pick)
+        return doubtful, pick.ambiguous, pick.covered if doubtful else 0.0
 
     def doubtful(self, pick: PoseEstimate) -> bool:
         """Whether something may lie on the pick (covered where seen, or shadowed by something higher),

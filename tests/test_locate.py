@@ -181,6 +181,9 @@ ONCE_MISSED = [
     # the first bolt found has 2 % of it under a neighbour's head, of which the scan shows half
     ("touching, camera -y", 13, SceneConfig(parts=5, sensor=IVC3DConfig(camera_side=-1,
                                                                          triangulation_angle_deg=31.7))),
+    # every pick doubtful, and the first found top down a bolt 1.9 % covered; the free bolt found after it was 0.0 %
+    # covered, doubtful for 4.5 % in the wall's shadow (rim-0009 of the accuracy benchmark's seeds 50000)
+    ("rim, covered first", 51009, SceneConfig(bin_walls=True)),
 ]
 
 

@@ -12,6 +12,7 @@ from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig, Locator, explanation_score, unexplained_share
 from registration.match import match_pick
 from registration.metrics import mssd, rotation_error_deg
+from registration.pose import PoseEstimate
 from registration.verify import PosedModel, VerifyConfig, verify_pose
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -489,6 +490,19 @@ def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguo
     assert sorted([ambiguous, shadowed], key=locator.rank)[0] is shadowed
 
 
+def test_of_doubtful_picks_the_one_seen_covered_less_comes_first_however_shadowed(channel_locator):
+    # covered is seen, shadowed only possible: the first doubtful pick found, 1.9 % covered, came before a free part
+    # 0.0 % covered and 4.5 % in the wall's shadow (the bolt's rim-0009 of seeds 50000); ties stay top down
+    from registration.pose import PoseEstimate
+
+    _, locator = channel_locator
+    covered = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.95, 0, covered=0.019, shadowed=0.006)
+    shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 1, covered=0.0, shadowed=0.045)
+    also_shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 2, covered=0.0, shadowed=0.02)
+    assert all(locator.doubtful(p) for p in (covered, shadowed, also_shadowed))
+    assert sorted([covered, shadowed, also_shadowed], key=locator.rank) == [shadowed, also_shadowed, covered]
+
+
 def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
     # a bolt lying 8 mm above a 12 mm rim: the top-down search finds no rim; once a part fails, the rim is found
     # layer by layer and no part is segmented on it (plate rim-0002 of seeds 160000: five of six candidates were
@@ -514,3 +528,4 @@ def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_tem
     assert state.rim_sought and rim.sum() > 500 and bolt_pixels.sum() > 50
     assert state.unsegmented()[rim].mean() > 0.99 and not state.unsegmented()[bolt_pixels].any()
     np.testing.assert_array_equal(state.searchable(), searchable)
+
