@@ -308,6 +308,7 @@ class Locator:
         self.turnovers = turnovers(mesh, database.mesh_symmetry) \
             if self.config.check_ambiguity and not database.symmetry.continuous else None
         self.middle = np.asarray(mesh.bounds, float).mean(axis=0)
+        self.pitch_mm = pitch
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
         # a flat face up leaves the turn about the vertical to its outline, within a whole sampling step: NCC tells
         # a flat face's neighbouring turns apart poorly, and its rough pose may be the neighbouring template's
@@ -621,8 +622,8 @@ class Locator:
         refined once more (`settle`) and kept so where that explains the scan better
         (`explanation_score` against `score`). Each half turn about an axis of the part
         that is not one of its symmetries (`turnovers`), about the middle of what the scan
-        shows of the pick (`seen_centre`), seated on the scan (`seated`), is refined and
-        verified like a hypothesis. The two are then weighed where they differ only
+        shows of the pick (`seen_centre`) and about the part's middle (`turned_over`),
+        seated on the scan (`seated`), is refined and verified like a hypothesis. The two are then weighed where they differ only
         (`told_apart`): judged on their whole footprints, a pose a pixel off its rival
         scores a few percent less for that alone (development channel pile-0000: right to
         1.1 mm, replaced by its turnover 19 mm off). A turnover the scan shows replaces
@@ -674,9 +675,19 @@ class Locator:
 
     def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:
         """Every turnover of `pose` (`turnovers`), about the middle of what the scan shows of it (`seen_centre`,
-        from its `verdict`), seated on the scan, refined and verified (`settle`): those the scan accepts."""
-        centre = self.seen_centre(state, pose, verdict.agree)
-        return [found for turn in self.turnovers
+        from its `verdict`) and about the middle of the part, seated on the scan, refined and verified (`settle`):
+        those the scan accepts.
+
+        About the part's middle, a half turn leaves its outline where it is: a plate leaning on
+        the rim or standing on its edge, its holes out of the scanner's sight, shows the same
+        from above upside down. Turned about the middle of its top edge only, it moved 7-46 mm
+        and was refused, and the plate upside down was picked at 1.00, not flagged ambiguous
+        (development plate rim-0001 and crowded-0004 of seeds 500000).
+        """
+        centres = [self.seen_centre(state, pose, verdict.agree)]
+        if np.linalg.norm(centres[0] - self.middle) > self.pitch_mm:
+            centres.append(self.middle)
+        return [found for centre in centres for turn in self.turnovers
                 if (found := self.settle(state, self.seated(state, turned_about(pose, turn, centre))))]
 
     def shows_rather(self, state: ScanState, first: PoseEstimate, second: PoseEstimate) -> bool:

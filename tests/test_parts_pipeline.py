@@ -493,8 +493,6 @@ def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguo
 def test_of_doubtful_picks_the_one_seen_covered_less_comes_first_however_shadowed(channel_locator):
     # covered is seen, shadowed only possible: the first doubtful pick found, 1.9 % covered, came before a free part
     # 0.0 % covered and 4.5 % in the wall's shadow (the bolt's rim-0009 of seeds 50000); ties stay top down
-    from registration.pose import PoseEstimate
-
     _, locator = channel_locator
     covered = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.95, 0, covered=0.019, shadowed=0.006)
     shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 1, covered=0.0, shadowed=0.045)
@@ -529,3 +527,28 @@ def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_tem
     assert state.unsegmented()[rim].mean() > 0.99 and not state.unsegmented()[bolt_pixels].any()
     np.testing.assert_array_equal(state.searchable(), searchable)
 
+
+def test_a_plate_on_its_edge_whose_holes_the_scanner_cannot_see_is_flagged_ambiguous():
+    # standing on its long edge in a crowded bin, a plate shows the scanner the top of that edge and nothing of
+    # its holes: upside down, it shows the same. Turned about the middle of what the scan shows of it, 4 mm along
+    # the edge from the plate's middle, each turnover moved it and was refused, and the plate upside down was
+    # picked at 1.00, not flagged ambiguous (development plate crowded-0004 of seeds 500000, simulated here as the
+    # benchmark does); about the plate's own middle, the turnover is a pose the scan cannot tell from it
+    from benchmarks.parts import SCENE_SETS
+
+    plate = zoo_part("plate")
+    crowded = SCENE_SETS["crowded"]
+    scene = next(simulate_piles(1, seed=512004, config=crowded.config(crowded.parts), part=plate))
+    truth = np.asarray(scene.truth["instances"][13]["pose"])
+    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, truth)
+    assert verdict.accepted
+    upside_down = [(refined, other) for refined, other in locator.turned_over(state, truth, verdict)
+                   if mssd(refined.pose, truth, plate.mesh.vertices, plate.symmetry) > 10.0]
+    assert upside_down and all(locator.told_apart(state, verdict, other) == 0 for _, other in upside_down)
+    estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0, verdict.covered,
+                            shadowed=verdict.shadowed, footprint=verdict.footprint)
+    picked = locator.turn_over(state, estimate, verdict.agree, explanation_score(verdict, verdict.agree))
+    assert picked.ambiguous and mssd(picked.pose, truth, plate.mesh.vertices, plate.symmetry) < RIGHT_MSSD_MM
