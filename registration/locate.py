@@ -25,7 +25,7 @@ from scanner.spikes import SpikeConfig, remove_spikes
 
 from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
-from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose
+from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose, slide_to_agree
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
 from .rim import RimConfig, frame_in_layers, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
@@ -554,7 +554,9 @@ class Locator:
         3. the turn again, every spin step, now that the axis is right; a wrong turn may have
            held the axis off by a degree or two, so ICP settles once more;
         4. where ICP could not observe a translation (a flat top, a bare shank), the outline
-           is laid on the scan's edges (`align_outline`).
+           is laid on the scan's edges (`align_outline`);
+        5. for a part sampled as round, left its axis unobserved, the pose is slid along it to
+           where its footprint agrees with the scan most (`slide_to_agree`).
         """
         config = self.config.refine
         start = rough_pose
@@ -573,6 +575,10 @@ class Locator:
                                          self.model.heights(refined.pose, state.calibration), state.calibration,
                                          config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm,
                                          self.outline_turn_deg)
+            if self.symmetry.continuous:
+                refined.pose = slide_to_agree(refined.pose, refined.weak, state.heights,
+                                              self.model.heights(refined.pose, state.calibration), state.calibration,
+                                              config, self.config.verify.agree_mm)
         return refined
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:

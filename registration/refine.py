@@ -74,6 +74,9 @@ class RefineConfig:
     spin_step_deg : float
         Step of the search over turns about the part's axis that the database's
         sampling left out (see `best_spin`): twice this before ICP, this after it.
+    slide_min_gain : float
+        `slide_to_agree` moves a pose along the axis ICP could not observe only where that
+        makes at least this fraction of its footprint more agree with the scan.
     """
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
@@ -85,6 +88,7 @@ class RefineConfig:
     max_shift_mm: float = 4.0
     max_turn_deg: float = 15.0
     spin_step_deg: float = 5.0
+    slide_min_gain: float = 0.03
 
 
 @dataclass
@@ -354,6 +358,64 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
         moved[:3, 3] = pivot + turn @ (pose[:3, 3] - pivot)
     # the shift seen from above, made along the weak directions themselves: a tilted face slides in its own plane
     moved[:3, 3] += directions @ np.linalg.lstsq(plane, basis @ best, rcond=None)[0]
+    return moved
+
+
+def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
+                   calibration, config: RefineConfig, agree_mm: float) -> np.ndarray:
+    """Slide the pose along the one direction ICP could not observe to where most of its footprint agrees with
+    the scan.
+
+    A lying dowel's side tells ICP nothing about where the dowel lies along its axis, and
+    its outline tells `align_outline` only where the outline agrees with the scan: with
+    one end laid on the shadow beyond the part and the other inside the part's scan,
+    neither end does, and a dowel 1.9 mm off along its axis was picked at 0.93 (the truth:
+    0.996; dowel seq00-0002 of seeds 600000). Moved by t along the weak direction d, the
+    model's height at pixel p + t d_xy is its height at p plus t d_z: the footprint
+    pixels whose scan there agrees within `agree_mm` are counted at every shift within
+    `config.max_shift_mm`, a pixel pitch / 2 apart, and the pose is moved to the middle of
+    the run of shifts with the most, the one nearest where it is, where that gains at least
+    `config.slide_min_gain` of the footprint.
+
+    Parameters
+    ----------
+    pose : (4, 4) ndarray
+    weak : (3, n) ndarray
+        Directions left unobserved (`Refinement.weak`); nothing is done unless exactly one
+        of them has a horizontal part the scan can show.
+    heights, model_heights : (H, W) ndarray
+        The scan, and the model raycast at `pose` (NaN off the model).
+    calibration : Calibration
+    config : RefineConfig
+    agree_mm : float
+    """
+    directions = weak[:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    rows, cols = np.nonzero(np.isfinite(model_heights))
+    if directions.shape[1] != 1 or len(rows) < OUTLINE_MIN_PIXELS:
+        return pose
+    direction = directions[:, 0]
+    pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    shifts = np.arange(-config.max_shift_mm, config.max_shift_mm + pitch / 4, pitch / 2)
+    model = model_heights[rows, cols]
+    at_rows = np.rint(rows[None, :] + np.outer(shifts, direction[1] / calibration.y_pitch_mm)).astype(int)
+    at_cols = np.rint(cols[None, :] + np.outer(shifts, direction[0] / calibration.x_pitch_mm)).astype(int)
+    inside = (at_rows >= 0) & (at_rows < heights.shape[0]) & (at_cols >= 0) & (at_cols < heights.shape[1])
+    scan = np.where(inside, heights[np.clip(at_rows, 0, heights.shape[0] - 1),
+                                    np.clip(at_cols, 0, heights.shape[1] - 1)], np.nan)
+    with np.errstate(invalid="ignore"):
+        agree = (np.abs(scan - model[None, :] - shifts[:, None] * direction[2]) <= agree_mm).sum(axis=1)
+    here = int(np.argmin(np.abs(shifts)))
+    if agree.max() - agree[here] < config.slide_min_gain * len(rows):
+        return pose
+    best = np.flatnonzero(agree == agree.max())
+    nearest = int(best[np.argmin(np.abs(shifts[best]))])
+    run = [nearest]   # the run of equally good shifts around the nearest: its middle
+    while run[-1] + 1 in best:
+        run.append(run[-1] + 1)
+    while run[0] - 1 in best:
+        run.insert(0, run[0] - 1)
+    moved = pose.copy()
+    moved[:3, 3] += float(np.mean(shifts[run])) * direction
     return moved
 
 

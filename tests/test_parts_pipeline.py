@@ -552,3 +552,26 @@ def test_a_plate_on_its_edge_whose_holes_the_scanner_cannot_see_is_flagged_ambig
                             shadowed=verdict.shadowed, footprint=verdict.footprint)
     picked = locator.turn_over(state, estimate, verdict.agree, explanation_score(verdict, verdict.agree))
     assert picked.ambiguous and mssd(picked.pose, truth, plate.mesh.vertices, plate.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
+    # a lying dowel's side tells ICP nothing about where it lies along its axis, and neither end of a pose off along
+    # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge
+    # to lay them on: picked 1.9 mm off at 0.93 (dowel seq00-0002 of seeds 600000, simulated here as the benchmark
+    # does)
+    from benchmarks.parts import SCENE_SETS
+    from scanner.scene import simulate_sequence
+
+    dowel = zoo_part("dowel")
+    sequence = SCENE_SETS["sequence"]
+    scene = next(s for s in simulate_sequence(644000, sequence.config(sequence.parts), dowel) if s.name.endswith("2"))
+    truth = np.asarray(scene.truth["instances"][0]["pose"])
+    database = build_database(dowel.mesh, Calibration(), DatabaseConfig(step_deg=STEP_DEG["dowel"]),
+                              part_name="dowel")
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    start = truth.copy()
+    start[:3, 3] += 1.9 * truth[:3, 2]                                    # along the dowel's axis, as picked
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    assert refined.unobserved == 1
+    assert mssd(refined.pose, truth, dowel.mesh.vertices, dowel.symmetry) < 0.5
