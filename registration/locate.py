@@ -308,7 +308,6 @@ class Locator:
         self.turnovers = turnovers(mesh, database.mesh_symmetry) \
             if self.config.check_ambiguity and not database.symmetry.continuous else None
         self.middle = np.asarray(mesh.bounds, float).mean(axis=0)
-        self.pitch_mm = pitch
         self.check_points = np.asarray(mesh.vertices, float)[:: max(1, len(mesh.vertices) // MAX_CHECK_POINTS)]
         # a flat face up leaves the turn about the vertical to its outline, within a whole sampling step: NCC tells
         # a flat face's neighbouring turns apart poorly, and its rough pose may be the neighbouring template's
@@ -688,10 +687,13 @@ class Locator:
         the rim or standing on its edge, its holes out of the scanner's sight, shows the same
         from above upside down. Turned about the middle of its top edge only, it moved 7-46 mm
         and was refused, and the plate upside down was picked at 1.00, not flagged ambiguous
-        (development plate rim-0001 and crowded-0004 of seeds 500000).
+        (development plate rim-0001 and crowded-0004 of seeds 500000). A half turn about
+        points less than half ICP's reach apart lands within its reach of the other, and
+        refined, where the other does: the part's middle is tried only farther from the
+        seen one (tried about both every time, the plate's scans took 1.37 times as long).
         """
         centres = [self.seen_centre(state, pose, verdict.agree)]
-        if np.linalg.norm(centres[0] - self.middle) > self.pitch_mm:
+        if np.linalg.norm(centres[0] - self.middle) > self.config.refine.max_shift_mm / 2:
             centres.append(self.middle)
         return [found for centre in centres for turn in self.turnovers
                 if (found := self.settle(state, self.seated(state, turned_about(pose, turn, centre))))]
