@@ -628,13 +628,13 @@ class Locator:
         (`explanation_score` against `score`). Each half turn about an axis of the part
         that is not one of its symmetries (`turnovers`), about the middle of what the scan
         shows of the pick (`seen_centre`) and about the part's middle (`turned_over`),
-        seated on the scan (`seated`), is refined and verified like a hypothesis. The two are then weighed where they differ only
-        (`told_apart`): judged on their whole footprints, a pose a pixel off its rival
-        scores a few percent less for that alone (development channel pile-0000: right to
-        1.1 mm, replaced by its turnover 19 mm off). A turnover the scan shows replaces
-        the pick; one it cannot tell from the pick, that moves the part by more than
-        `ambiguity_mm` (least over its symmetries, at the farthest vertex), makes the pick
-        ambiguous.
+        seated on the scan (`seated`), is refined and verified like a hypothesis. The two
+        are then weighed where they differ only (`told_apart`): judged on their whole
+        footprints, a pose a pixel off its rival scores a few percent less for that alone
+        (development channel pile-0000: right to 1.1 mm, replaced by its turnover 19 mm off).
+        A turnover the scan shows replaces the pick; one it cannot tell from the pick, that
+        moves the part by more than `ambiguity_mm` (least over its symmetries, at the
+        farthest vertex), makes the pick ambiguous.
         """
         best, verdict = estimate, self.verdict(state, estimate.pose)
         # the pick refined once more, as each turned-over pose is: a turnover that only had a second refinement
