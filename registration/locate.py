@@ -570,14 +570,16 @@ class Locator:
             settle = replace(config, correspondence_mm=config.correspondence_mm[-2:])
             refined = refine_pose(points, turned, self.surface, settle)
         if refined.unobserved:
-            refined.pose = align_outline(refined.pose, refined.weak, state.heights,
-                                         self.model.heights(refined.pose, state.calibration), state.calibration,
-                                         config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm,
-                                         self.outline_turn_deg)
+            model_heights = self.model.heights(refined.pose, state.calibration)
+            aligned = align_outline(refined.pose, refined.weak, state.heights, model_heights, state.calibration,
+                                    config, self.config.segment.edge_jump_mm, self.config.verify.agree_mm,
+                                    self.outline_turn_deg)
             if self.symmetry.continuous:
-                refined.pose = slide_to_agree(refined.pose, refined.weak, state.heights,
-                                              self.model.heights(refined.pose, state.calibration), state.calibration,
-                                              config, self.config.verify.agree_mm)
+                if aligned is not refined.pose:   # moved: the model is raycast where it now is
+                    model_heights = self.model.heights(aligned, state.calibration)
+                aligned = slide_to_agree(aligned, refined.weak, state.heights, model_heights, state.calibration,
+                                         config, self.config.verify.agree_mm)
+            refined.pose = aligned
         return refined
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:

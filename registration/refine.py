@@ -275,6 +275,11 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     return result
 
 
+def shown_directions(weak: np.ndarray) -> np.ndarray:
+    """The directions of `weak` (3, n) whose horizontal part the scan can show (`OUTLINE_MIN_COMPONENT`)."""
+    return weak[:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+
+
 def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
                   calibration, config: RefineConfig, edge_jump_mm: float, agree_mm: float,
                   turn_deg: float = 0.0) -> np.ndarray:
@@ -309,7 +314,7 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
 
     from .segment import depth_edges
 
-    directions = weak[:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    directions = shown_directions(weak)
     plane = directions[:2]                               # their horizontal parts, what the outline shows
     footprint = np.isfinite(model_heights)
     if plane.shape[1] == 0 or not footprint.any():
@@ -389,7 +394,7 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     config : RefineConfig
     agree_mm : float
     """
-    directions = weak[:, np.linalg.norm(weak[:2], axis=0) > OUTLINE_MIN_COMPONENT]
+    directions = shown_directions(weak)
     rows, cols = np.nonzero(np.isfinite(model_heights))
     if directions.shape[1] != 1 or len(rows) < OUTLINE_MIN_PIXELS:
         return pose
