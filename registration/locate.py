@@ -535,7 +535,7 @@ class Locator:
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
-                                    verdict.footprint)
+                                    verdict.footprint, overhung=verdict.overhung)
             key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
@@ -613,9 +613,9 @@ class Locator:
         return doubtful, pick.ambiguous, pick.covered if doubtful else 0.0
 
     def doubtful(self, pick: PoseEstimate) -> bool:
-        """Whether something may lie on the pick (covered where seen, or shadowed by something higher),
-        or its pose is ambiguous."""
-        return pick.covered + pick.shadowed > self.config.verify.max_doubt or pick.ambiguous
+        """Whether something may lie on the pick (covered where seen, shadowed by something higher, or its
+        outline overhung by it), or its pose is ambiguous."""
+        return pick.covered + pick.shadowed + pick.overhung > self.config.verify.max_doubt or pick.ambiguous
 
     def turn_over(self, state: ScanState, estimate: PoseEstimate, grouping: np.ndarray,
                   score: float) -> PoseEstimate:
@@ -772,7 +772,7 @@ class Locator:
         """`estimate` with the pose of another refinement and its verdict."""
         return replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
                        confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
-                       unobserved_dof=refined.unobserved, footprint=verdict.footprint)
+                       overhung=verdict.overhung, unobserved_dof=refined.unobserved, footprint=verdict.footprint)
 
     def verdict(self, state: ScanState, pose: np.ndarray):
         """The depth check of `pose` in this scan."""

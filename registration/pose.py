@@ -57,6 +57,9 @@ class PoseEstimate:
     shadowed : float
         Fraction of the footprint hidden in the shadow of something higher close by,
         which may lie on the part unseen.
+    overhung : float
+        Fraction of the footprint, on its outline, where a higher neighbour reaches over
+        the part in the scan: it may lie on the part's edge.
     candidate_mask : ndarray or None
         The segmented pixels, for pictures.
     ambiguous : bool
@@ -85,6 +88,7 @@ class PoseEstimate:
     ambiguous: bool = False
     grasp: object | None = None
     no_grasp: str | None = None
+    overhung: float = 0.0
 
     @property
     def pick_point_mm(self) -> np.ndarray:
@@ -114,6 +118,7 @@ class PoseEstimate:
             "kuka_abc_deg": np.round(self.kuka_abc_deg, 4).tolist(),
             "covered": round(float(self.covered), 4),
             "shadowed": round(float(self.shadowed), 4),
+            "overhung": round(float(self.overhung), 4),
             "segmentation": int(self.segmentation),
             "ambiguous": bool(self.ambiguous),
             "grasp": self.grasp.to_dict() if self.grasp is not None else None,

@@ -138,6 +138,10 @@ class Verdict:
         How far the posed model reaches below the floor (0 if it does not, or no floor was given).
     agree : (H, W) bool ndarray
         The judged pixels where scan and model agree.
+    overhung : float
+        Outline pixels (those `edge_px` leaves unjudged) where a higher surface beside the
+        part reaches over it in the scan (`overhung_outline`), over all judged pixels: it
+        may lie on the part's edge.
     """
 
     confidence: float
@@ -152,6 +156,7 @@ class Verdict:
     shadowed: float = 0.0
     sunk_mm: float = 0.0
     agree: np.ndarray | None = None
+    overhung: float = 0.0
 
 
 class PosedModel:
@@ -238,6 +243,8 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     above = int((difference > config.agree_mm).sum())
     below = int((difference < -config.agree_mm).sum())
     edge = edge_heights(model_local) if footprint.any() else None
+    beside = beside_higher(scan, model_local, footprint, config, edge)
+    overhung = int(overhung_outline(scan, model_local, footprint, judged, beside, config).sum())
     unexplained = shadowed = 0
     if camera is not None:
         unseen = expected_missing(heights, model_heights, calibration, config, camera)[crop]
@@ -246,7 +253,6 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
         # it may lie on the part
         others = np.where(footprint_all, np.nan, heights)
         by_others = camera.hidden(model_heights, others, calibration, margin_mm=config.agree_mm)[crop]
-        beside = beside_higher(scan, model_local, footprint, config, edge)
         shadowed = int((judged & ~scanned & (by_others | beside)).sum())
     n = max(agree + above + below + unexplained, 1)
     continued = outline_continued(scan, model_local, footprint, config, edge)
@@ -256,8 +262,9 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
                 and measured_fraction >= config.min_measured and continued <= config.max_continued
                 and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
+    judged_px = max(int(judged.sum()), 1)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint_all,
-                   model_heights, accepted, shadowed / max(int(judged.sum()), 1), sunk, agreeing)
+                   model_heights, accepted, shadowed / judged_px, sunk, agreeing, overhung / judged_px)
 
 
 @dataclass(frozen=True)
@@ -374,6 +381,22 @@ def beside_higher(heights: np.ndarray, model_heights: np.ndarray, footprint: np.
     higher = np.zeros(footprint.shape, bool)
     higher[near] = heights[near] > edge[near] + config.agree_mm
     return compiled.dilate(higher, config.overhang_px) if higher.any() else higher
+
+
+def overhung_outline(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray, judged: np.ndarray,
+                     beside: np.ndarray, config: VerifyConfig) -> np.ndarray:
+    """Outline pixels the depth check leaves unjudged (`edge_px`) where the scan stands above the model, beside a
+    higher surface (`beside`: `beside_higher`): a neighbour that reaches over the part's edge.
+
+    A pose a fraction of a pixel off puts the scan of the floor, or of the part itself, on
+    its outline, never a surface above it; only a higher neighbour next to the outline
+    can, and then it may lie on the edge (a plate leaning on one that lies flat, its
+    lower edge over the flat one's by a pixel: development plate pile-0006 of seeds
+    700000, 2.6 % of it covered, none of that seen, picked at 1.00).
+    """
+    rim = footprint & ~judged & beside & np.isfinite(heights)
+    rim[rim] = heights[rim] > model_heights[rim] + config.agree_mm
+    return rim
 
 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,

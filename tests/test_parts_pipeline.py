@@ -554,6 +554,36 @@ def test_a_plate_on_its_edge_whose_holes_the_scanner_cannot_see_is_flagged_ambig
     assert picked.ambiguous and mssd(picked.pose, truth, plate.mesh.vertices, plate.symmetry) < RIGHT_MSSD_MM
 
 
+def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan_shows_nothing_on_it():
+    # a plate leaning on one that lies flat reaches over its edge by a pixel, on the outline the depth check leaves
+    # unjudged: 2.6 % of the flat one is covered in the truth, none of it seen, and it was picked at 1.00 before the
+    # free plates above it were looked at (plate pile-0006 of seeds 700000, simulated here as the benchmark does)
+    from benchmarks.parts import SCENE_SETS
+
+    plate = zoo_part("plate")
+    pile = SCENE_SETS["pile"]
+    scene = next(simulate_piles(1, seed=710006, config=pile.config(pile.parts), part=plate))
+    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    doubt = locator.config.verify.max_doubt
+
+    def judged(instance):
+        pose = np.asarray(instance["pose"])
+        verdict = locator.verdict(state, pose)
+        return verdict, PoseEstimate(pose, pose, 1.0, 1.0, 0.0, verdict.confidence, 0, verdict.covered,
+                                     shadowed=verdict.shadowed, overhung=verdict.overhung)
+
+    leaned_on = scene.truth["instances"][3]
+    verdict, estimate = judged(leaned_on)
+    assert leaned_on["covered_fraction"] > 0.02 and not leaned_on["pickable"]
+    assert verdict.accepted and verdict.covered + verdict.shadowed < doubt < verdict.overhung
+    assert locator.doubtful(estimate)
+    free = [judged(instance) for instance in scene.truth["instances"] if instance["pickable"]]
+    assert len(free) == 3
+    assert all(verdict.accepted and verdict.overhung == 0.0 and not locator.doubtful(e) for verdict, e in free)
+
+
 def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
     # a lying dowel's side tells ICP nothing about where it lies along its axis, and neither end of a pose off along
     # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge
