@@ -75,6 +75,11 @@ SEARCH_MEMORY_SHARE = 0.5
 NANMEDIAN_SHORT_AXIS = 600
 # Dense templates expanded at once while the index is built.
 INDEX_CHUNK_BYTES = 32 * 2**20
+# The coarse search scores the depth error of the templates with a placement the outline allows only, where
+# they are fewer than this share of all (copying them costs about as much as scoring the rest), ...
+SCORED_SHARE = 0.75
+# ...judged a little looser than `combined_error` judges them (float32 against float64 sums).
+PLACE_SLACK = 1e-6
 # BLAS sums a small matrix product in another order than a large one: every product of the coarse
 # search is padded to at least this many multiply-adds, so that a template's sums do not depend on
 # the block it is scored in (tests/test_memory.py checks blocks of 1, 7 and all templates).
@@ -1069,6 +1074,10 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
 
     The masked sums are matrix products; what is made of them, pixel pair by pixel
     pair, is one compiled pass (`combined_error`) for the depth error of `masked_ncc`.
+    Over shared placements, the outline is counted first, and the depth error is
+    scored only for templates with a placement it allows (`may_place`), where few
+    have one (a grouping smaller than any view: development bracket scans of seeds
+    600000, where a search in six scored none).
 
     Returns
     -------
@@ -1088,10 +1097,40 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
         coverage = overlap / np.maximum(stack.area[:, None], 1)
         ok = (coverage >= min_coverage) & (iou > min_iou)
         return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
+    if patches.ndim == 2:
+        placeable = np.flatnonzero(may_place(overlap, shared, candidate_px, stack.area, min_coverage, min_iou))
+        if len(placeable) < SCORED_SHARE * len(stack):
+            # the depth error only of templates with a placement the outline allows (their sums are the same in
+            # any block: `exact_product`); the rest stay infinite
+            error = np.full(overlap.shape, np.inf)
+            if len(placeable):
+                error[placeable] = depth_over_overlap(stack.subset(placeable), patches, valid, overlap[placeable],
+                                                      shared[placeable], candidate_px[placeable], min_coverage,
+                                                      min_iou)
+            return error
+    return depth_over_overlap(stack, patches, valid, overlap, shared, candidate_px, min_coverage, min_iou)
+
+
+def depth_over_overlap(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, overlap: np.ndarray,
+                       shared: np.ndarray, candidate_px: np.ndarray, min_coverage: float,
+                       min_iou: float) -> np.ndarray:
+    """`placement_error` from the outline's counts (`overlap`, `shared`: (K, S)): the masked sums
+    (`masked_sums`), then `combined_error`."""
     n, sum_t, sum_t2, sum_s, sum_s2, sum_ts = masked_sums(stack, patches, valid)
     return combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, candidate_px,
                           stack.area.astype(np.float32), np.float32(min_coverage), float(min_iou),
                           float(MIN_OVERLAP_PX), np.float32(MIN_VARIANCE))
+
+
+def may_place(overlap: np.ndarray, shared: np.ndarray, candidate_px: np.ndarray, area: np.ndarray,
+              min_coverage: float, min_iou: float) -> np.ndarray:
+    """(K,) bool: templates with a placement whose coverage and IoU `combined_error` may score (a little
+    looser than it, so that none it scores is left out)."""
+    coverage = overlap / np.maximum(area[:, None], 1)
+    union = overlap.astype(np.float64) + candidate_px - shared
+    iou = shared / np.maximum(union, 1.0)
+    ok = (coverage >= min_coverage * (1 - PLACE_SLACK)) & (iou > min_iou * (1 - PLACE_SLACK))
+    return ok.any(axis=1)
 
 
 def numpy_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
@@ -1124,13 +1163,13 @@ def masked_sums(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray):
     s = np.where(valid, patches - level, 0.0).astype(np.float32)
     pixels = valid.astype(np.float32)
     scan_sets = np.concatenate([s, s * s], axis=-2)
-    if patches.ndim == 2:
+    if patches.ndim == 2:  # six products of (K, P) by (P, S), none more: the mask by s and s^2, the depth by s
         k = len(stack)
         counts = exact_product(stack.weights.reshape(3 * k, -1), pixels).reshape(3, k, -1)
-        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
-    else:
-        counts = np.einsum("gkp,ksp->gks", stack.weights, pixels)
-        sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
+        scan_sums = exact_product(stack.weights[0], scan_sets)
+        return counts[0], counts[1], counts[2], scan_sums[:, :n_s], scan_sums[:, n_s:], exact_product(stack.weights[1], s)
+    counts = np.einsum("gkp,ksp->gks", stack.weights, pixels)
+    sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
     return counts[0], counts[1], counts[2], sums[0, :, :n_s], sums[0, :, n_s:], sums[1, :, :n_s]
 
 

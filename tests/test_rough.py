@@ -458,6 +458,32 @@ def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
     np.testing.assert_array_equal(compiled, reference)
 
 
+def test_templates_no_placement_allows_get_no_depth_error_and_the_rest_the_same_numbers(monkeypatch):
+    """Where few templates have a placement whose outline the candidate allows, only they are scored, to the bit."""
+    import registration.rough as rough
+
+    rng = np.random.default_rng(22)
+    k, s, shape = 40, 30, (7, 9)
+    depth = rng.normal(4.0, 1.5, (k, *shape))
+    mask = np.zeros((k, *shape), bool)
+    mask[:10, :, :5] = True                            # ten templates on the left of the window...
+    mask[10:, :, 5:] = True                            # ...thirty on its right
+    stack = TemplateStack.of(depth, mask, inner_masks(mask, 1))
+    p = shape[0] * shape[1]
+    patches = 20.0 + rng.normal(0.0, 1.0, (s, p))
+    valid = rng.random((s, p)) < 0.9
+    candidate = valid & (np.arange(p) % shape[1] < 5)  # the candidate lies on the left only
+    scored = []
+    masked_sums = rough.masked_sums
+    monkeypatch.setattr(rough, "masked_sums", lambda stack, *a: scored.append(len(stack)) or masked_sums(stack, *a))
+    error = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
+    assert scored == [10]
+    assert np.isfinite(error[:10]).all() and np.isinf(error[10:]).all()
+    np.testing.assert_array_equal(error, numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25))
+    nowhere = np.zeros_like(candidate)                 # a candidate no template can overlap
+    assert np.isinf(placement_error(stack, patches, valid, nowhere, 0.4, min_iou=0.25)).all() and scored == [10]
+
+
 def _footprint_error_in_numpy(pixels, window, placed, shape, min_coverage, robust_mm, min_iou):
     """footprint_error as binpick wrote it with numpy before its passes were compiled: the reference."""
     from registration.rough import MIN_OVERLAP_PX, TRUNCATION_ROUNDS
