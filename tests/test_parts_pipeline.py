@@ -584,6 +584,50 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
     assert all(verdict.accepted and verdict.overhung == 0.0 and not locator.doubtful(e) for verdict, e in free)
 
 
+@pytest.mark.xfail(strict=True, reason="BUG: verify.outline_continued takes a neighbour's surface that meets one "
+                   "side of a part at its edge height for the outline carrying on (0.30 of the ring, over "
+                   "max_continued 0.25), and refuses the free plate's right pose; the plate turnovers it refuses at "
+                   "0.26-0.44 are not told from it by the ring against the model's plane carried on, by the ring "
+                   "reached across the gap, or by the outer ring and the holes' rings apart (development seeds "
+                   "600000, 2026-12-21)")
+def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_accepted():
+    # the topmost plate of a crowded bin, nothing on it, right to 0.1 mm at 0.997, refused: the one accepted after it
+    # was a plate 2.75 % covered (plate crowded-0003 of seeds 700000, simulated here as the benchmark does)
+    from benchmarks.parts import SCENE_SETS
+
+    plate = zoo_part("plate")
+    crowded = SCENE_SETS["crowded"]
+    scene = next(simulate_piles(1, seed=712003, config=crowded.config(crowded.parts), part=plate))
+    free = scene.truth["instances"][13]
+    assert free["pickable"] and free["covered_fraction"] == 0.0
+    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
+    locator = Locator(database)
+    verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
+    assert verdict.confidence > 0.99 and verdict.covered == 0.0
+    assert verdict.accepted
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() joins to a master label (a "
+                   "bracket's standing leg, 116 px) the legs of its neighbours within join_distance, into a grouping "
+                   "larger than any view of the part (4 422 px, max_area_px 2 517); refused, all of it is set aside, "
+                   "and with it two free brackets that touch at one height and share one fine label (development "
+                   "bracket pile-0009 of seeds 700000: no pick, 2026-12-21)")
+def test_the_topmost_grouping_of_touching_brackets_is_no_larger_than_a_bracket():
+    from benchmarks.parts import SCENE_SETS
+    from registration.segment import segment_topmost
+
+    bracket = zoo_part("bracket")
+    pile = SCENE_SETS["pile"]
+    scene = next(simulate_piles(1, seed=700009, config=pile.config(pile.parts), part=bracket))
+    database = build_database(bracket.mesh, Calibration(), DatabaseConfig(step_deg=30.0), part_name="bracket")
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
+                                locator.config.spikes.max_spike_px)
+    assert candidate.algorithm == 2
+    assert candidate.mask.sum() <= locator.config.segment.max_area_px
+
+
 def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
     # a lying dowel's side tells ICP nothing about where it lies along its axis, and neither end of a pose off along
     # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge
