@@ -1098,7 +1098,7 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
         ok = (coverage >= min_coverage) & (iou > min_iou)
         return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
     if patches.ndim == 2:
-        placeable = np.flatnonzero(may_place(overlap, shared, candidate_px, stack.area, min_coverage, min_iou))
+        placeable = np.flatnonzero(may_place(overlap, shared, candidate_px[0], stack.area, min_coverage, min_iou))
         if len(placeable) < SCORED_SHARE * len(stack):
             # the depth error only of templates with a placement the outline allows (their sums are the same in
             # any block: `exact_product`); the rest stay infinite
@@ -1125,12 +1125,27 @@ def depth_over_overlap(stack: TemplateStack, patches: np.ndarray, valid: np.ndar
 def may_place(overlap: np.ndarray, shared: np.ndarray, candidate_px: np.ndarray, area: np.ndarray,
               min_coverage: float, min_iou: float) -> np.ndarray:
     """(K,) bool: templates with a placement whose coverage and IoU `combined_error` may score (a little
-    looser than it, so that none it scores is left out)."""
-    coverage = overlap / np.maximum(area[:, None], 1)
-    union = overlap.astype(np.float64) + candidate_px - shared
-    iou = shared / np.maximum(union, 1.0)
-    ok = (coverage >= min_coverage * (1 - PLACE_SLACK)) & (iou > min_iou * (1 - PLACE_SLACK))
-    return ok.any(axis=1)
+    looser than it, so that none it scores is left out); `overlap`, `shared` are (K, S), `candidate_px` (S,)."""
+    return placeable_rows(overlap, shared, np.asarray(candidate_px, np.float64), area.astype(np.float32),
+                          np.float32(min_coverage * (1 - PLACE_SLACK)), float(min_iou * (1 - PLACE_SLACK)))
+
+
+@njit(cache=True, nogil=True)
+def placeable_rows(overlap, shared, candidate_px, area, min_coverage, min_iou):  # pragma: no cover - compiled
+    """`may_place`'s pass: each row's placements in turn, up to the first that passes (the arithmetic of
+    `combined_error`); numpy's whole (K, S) arrays took 10 ms a search for the nut's 11 436 templates."""
+    k, m = overlap.shape
+    found = np.zeros(k, np.bool_)
+    for i in range(k):
+        floor = area[i] if area[i] > np.float32(1) else np.float32(1)
+        for j in range(m):
+            if overlap[i, j] / floor < min_coverage:
+                continue
+            union = (np.float64(overlap[i, j]) + candidate_px[j]) - np.float64(shared[i, j])
+            if np.float64(shared[i, j]) / (union if union > 1.0 else 1.0) > min_iou:
+                found[i] = True
+                break
+    return found
 
 
 def numpy_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
