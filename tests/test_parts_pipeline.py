@@ -528,20 +528,30 @@ def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_tem
     np.testing.assert_array_equal(state.searchable(), searchable)
 
 
+def benchmark_scene(part, set_name: str, seed: int):
+    """One scene of a `benchmarks/parts.py` scene set, simulated as the benchmark does: its scene k of a set whose
+    first seed is S (`part_seed`) is seed S + k."""
+    from benchmarks.parts import SCENE_SETS
+
+    scene_set = SCENE_SETS[set_name]
+    return next(simulate_piles(1, seed=seed, config=scene_set.config(scene_set.parts), part=part))
+
+
+def coarse_locator(part, step_deg: float) -> Locator:
+    """A locator on a database of `part` far coarser than build-db's, for tests of what follows the search."""
+    return Locator(build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=step_deg), part_name=part.name))
+
+
 def test_a_plate_on_its_edge_whose_holes_the_scanner_cannot_see_is_flagged_ambiguous():
     # standing on its long edge in a crowded bin, a plate shows the scanner the top of that edge and nothing of
     # its holes: upside down, it shows the same. Turned about the middle of what the scan shows of it, 4 mm along
     # the edge from the plate's middle, each turnover moved it and was refused, and the plate upside down was
     # picked at 1.00, not flagged ambiguous (development plate crowded-0004 of seeds 500000, simulated here as the
     # benchmark does); about the plate's own middle, the turnover is a pose the scan cannot tell from it
-    from benchmarks.parts import SCENE_SETS
-
     plate = zoo_part("plate")
-    crowded = SCENE_SETS["crowded"]
-    scene = next(simulate_piles(1, seed=512004, config=crowded.config(crowded.parts), part=plate))
+    scene = benchmark_scene(plate, "crowded", 512004)
     truth = np.asarray(scene.truth["instances"][13]["pose"])
-    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
-    locator = Locator(database)
+    locator = coarse_locator(plate, 60.0)
     state = locator.prepare(scene.scan)
     verdict = locator.verdict(state, truth)
     assert verdict.accepted
@@ -558,13 +568,8 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
     # a plate leaning on one that lies flat reaches over its edge by a pixel, on the outline the depth check leaves
     # unjudged: 2.6 % of the flat one is covered in the truth, none of it seen, and it was picked at 1.00 before the
     # free plates above it were looked at (plate pile-0006 of seeds 700000, simulated here as the benchmark does)
-    from benchmarks.parts import SCENE_SETS
-
-    plate = zoo_part("plate")
-    pile = SCENE_SETS["pile"]
-    scene = next(simulate_piles(1, seed=710006, config=pile.config(pile.parts), part=plate))
-    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
-    locator = Locator(database)
+    scene = benchmark_scene(zoo_part("plate"), "pile", 710006)
+    locator = coarse_locator(zoo_part("plate"), 60.0)
     state = locator.prepare(scene.scan)
     doubt = locator.config.verify.max_doubt
 
@@ -593,15 +598,10 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
 def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_accepted():
     # the topmost plate of a crowded bin, nothing on it, right to 0.1 mm at 0.997, refused: the one accepted after it
     # was a plate 2.75 % covered (plate crowded-0003 of seeds 700000, simulated here as the benchmark does)
-    from benchmarks.parts import SCENE_SETS
-
-    plate = zoo_part("plate")
-    crowded = SCENE_SETS["crowded"]
-    scene = next(simulate_piles(1, seed=712003, config=crowded.config(crowded.parts), part=plate))
+    scene = benchmark_scene(zoo_part("plate"), "crowded", 712003)
     free = scene.truth["instances"][13]
     assert free["pickable"] and free["covered_fraction"] == 0.0
-    database = build_database(plate.mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="plate")
-    locator = Locator(database)
+    locator = coarse_locator(zoo_part("plate"), 60.0)
     verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
     assert verdict.confidence > 0.99 and verdict.covered == 0.0
     assert verdict.accepted
@@ -613,14 +613,10 @@ def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_acc
                    "and with it two free brackets that touch at one height and share one fine label (development "
                    "bracket pile-0009 of seeds 700000: no pick, 2026-12-21)")
 def test_the_topmost_grouping_of_touching_brackets_is_no_larger_than_a_bracket():
-    from benchmarks.parts import SCENE_SETS
     from registration.segment import segment_topmost
 
-    bracket = zoo_part("bracket")
-    pile = SCENE_SETS["pile"]
-    scene = next(simulate_piles(1, seed=700009, config=pile.config(pile.parts), part=bracket))
-    database = build_database(bracket.mesh, Calibration(), DatabaseConfig(step_deg=30.0), part_name="bracket")
-    locator = Locator(database)
+    scene = benchmark_scene(zoo_part("bracket"), "pile", 700009)
+    locator = coarse_locator(zoo_part("bracket"), 30.0)     # at 60 deg the segmentation's areas differ: no bug
     state = locator.prepare(scene.scan)
     candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
                                 locator.config.spikes.max_spike_px)
