@@ -1087,9 +1087,8 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
     n_s = patches.shape[-2]
     overlap, shared = counts[:, :n_s], counts[:, n_s:]
-    candidate_px = candidate.sum(axis=-1).astype(np.float64)
-    if candidate_px.ndim == 1:
-        candidate_px = np.broadcast_to(candidate_px, overlap.shape)
+    per_placement_px = candidate.sum(axis=-1).astype(np.float64)      # (S,) shared placements, else (K, S)
+    candidate_px = np.broadcast_to(per_placement_px, overlap.shape)
     if robust_mm is not None and patches.ndim == 3:
         rms = truncated_depth_error(stack, patches, valid, robust_mm)
         union = overlap + candidate_px - shared
@@ -1098,7 +1097,7 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
         ok = (coverage >= min_coverage) & (iou > min_iou)
         return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
     if patches.ndim == 2:
-        placeable = np.flatnonzero(may_place(overlap, shared, candidate_px[0], stack.area, min_coverage, min_iou))
+        placeable = np.flatnonzero(may_place(overlap, shared, per_placement_px, stack.area, min_coverage, min_iou))
         if len(placeable) < SCORED_SHARE * len(stack):
             # the depth error only of templates with a placement the outline allows (their sums are the same in
             # any block: `exact_product`); the rest stay infinite
@@ -1182,7 +1181,8 @@ def masked_sums(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray):
         k = len(stack)
         counts = exact_product(stack.weights.reshape(3 * k, -1), pixels).reshape(3, k, -1)
         scan_sums = exact_product(stack.weights[0], scan_sets)
-        return counts[0], counts[1], counts[2], scan_sums[:, :n_s], scan_sums[:, n_s:], exact_product(stack.weights[1], s)
+        sum_ts = exact_product(stack.weights[1], s)
+        return counts[0], counts[1], counts[2], scan_sums[:, :n_s], scan_sums[:, n_s:], sum_ts
     counts = np.einsum("gkp,ksp->gks", stack.weights, pixels)
     sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
     return counts[0], counts[1], counts[2], sums[0, :, :n_s], sums[0, :, n_s:], sums[1, :, :n_s]

@@ -568,8 +568,9 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
     # a plate leaning on one that lies flat reaches over its edge by a pixel, on the outline the depth check leaves
     # unjudged: 2.6 % of the flat one is covered in the truth, none of it seen, and it was picked at 1.00 before the
     # free plates above it were looked at (plate pile-0006 of seeds 700000, simulated here as the benchmark does)
-    scene = benchmark_scene(zoo_part("plate"), "pile", 710006)
-    locator = coarse_locator(zoo_part("plate"), 60.0)
+    plate = zoo_part("plate")
+    scene = benchmark_scene(plate, "pile", 710006)
+    locator = coarse_locator(plate, 60.0)
     state = locator.prepare(scene.scan)
     doubt = locator.config.verify.max_doubt
 
@@ -598,10 +599,11 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
 def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_accepted():
     # the topmost plate of a crowded bin, nothing on it, right to 0.1 mm at 0.997, refused: the one accepted after it
     # was a plate 2.75 % covered (plate crowded-0003 of seeds 700000, simulated here as the benchmark does)
-    scene = benchmark_scene(zoo_part("plate"), "crowded", 712003)
+    plate = zoo_part("plate")
+    scene = benchmark_scene(plate, "crowded", 712003)
     free = scene.truth["instances"][13]
     assert free["pickable"] and free["covered_fraction"] == 0.0
-    locator = coarse_locator(zoo_part("plate"), 60.0)
+    locator = coarse_locator(plate, 60.0)
     verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
     assert verdict.confidence > 0.99 and verdict.covered == 0.0
     assert verdict.accepted
@@ -615,8 +617,9 @@ def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_acc
 def test_the_topmost_grouping_of_touching_brackets_is_no_larger_than_a_bracket():
     from registration.segment import segment_topmost
 
-    scene = benchmark_scene(zoo_part("bracket"), "pile", 700009)
-    locator = coarse_locator(zoo_part("bracket"), 30.0)     # at 60 deg the segmentation's areas differ: no bug
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "pile", 700009)
+    locator = coarse_locator(bracket, 30.0)     # at 60 deg the segmentation's areas differ: no bug
     state = locator.prepare(scene.scan)
     candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
                                 locator.config.spikes.max_spike_px)
