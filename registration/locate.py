@@ -334,13 +334,13 @@ class Locator:
             for retry, grouping in enumerate(candidate.groupings):  # the next grouping only if the one before fails
                 if accepted:
                     break
-                regrouped = grouping is candidate.regrouped
+                guessed = candidate.guessed(grouping)
                 found, found_accepted, found_score = self.search(state, candidate, grouping, timer, wider=bool(retry),
-                                                                 sure=regrouped)
-                # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, the
-                # regrouped one's only where nothing else does
+                                                                 sure=guessed)
+                # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, a guessed
+                # grouping's only where nothing else does
                 if found is not None and (found_accepted or estimate is None
-                                          or (not regrouped and found.confidence > estimate.confidence)):
+                                          or (not guessed and found.confidence > estimate.confidence)):
                     estimate, accepted, score = found, found_accepted, found_score
                     explained = candidate.judged(grouping)
             if not accepted and estimate is not None and self.turnovers is not None \
@@ -440,7 +440,7 @@ class Locator:
         taken only where the scan agrees with it surely (`VerifyConfig.sure_confidence`):
         searched wider, a grouping of pieces of several brackets fitted one of them
         35-64 mm off with confidence 0.80-0.94 (development seeds). `sure`: every pose
-        found must be sure so (the regrouped grouping, `Candidate.regrouped`).
+        found must be sure so (a grouping the algorithms did not make, `Candidate.guessed`).
 
         A pose accepted though it explains less of the candidate than the depth check asks
         of its own footprint (`explanation_score` below `VerifyConfig.min_confidence`) is

@@ -7,6 +7,8 @@
                                        window left out; master label (highest mean),
                                        drop low labels, join labels whose centres
                                        are closer than half the part
+    ──▶ the grouping's pieces where it narrows to a neck (two parts touching at one
+        height), to be tried if it fails
 
 Every threshold comes from the part (its diameter and the pixel areas of its
 templates) and the calibration (pixel pitch), through `SegmentConfig.for_part`; the
@@ -55,6 +57,10 @@ class SegmentConfig:
     master_fraction : float
         Algorithm 2 drops labels whose mean height above the cut is below this
         fraction of the master label's (thesis: 20 %).
+    neck_fraction : float
+        A grouping narrower somewhere than this fraction of its widest is split there into
+        pieces (`split_at_necks`), each tried if the grouping fails: two parts touching at
+        one height, which no depth edge parts.
     top_band_mm : float
         Depth of the band below a structure's top that `oversized_tops` measures.
     max_top_extent_mm : float
@@ -70,6 +76,7 @@ class SegmentConfig:
     fragment_area_px: int
     join_distance_mm: float
     master_fraction: float = 0.2
+    neck_fraction: float = 0.5
     top_band_mm: float = 3.0
     max_top_extent_mm: float = 30.0
 
@@ -135,6 +142,10 @@ class Candidate:
         The grouping with the thin faces above it that its own depth edges ate
         (`regroup`): a U-channel's two walls beside its web, a bracket's leg standing up
         from the leg that lies flat. None where edges ate nothing above the grouping.
+    pieces : tuple of (H, W) bool ndarray
+        The pieces `mask` falls into at its necks (`split_at_necks`), highest first: two
+        parts that touch at one height make one label, and neither matches it whole.
+        Empty where it has no neck.
     """
 
     mask: np.ndarray
@@ -143,17 +154,27 @@ class Candidate:
     window: tuple[slice, slice]
     alternative: np.ndarray | None = None
     regrouped: np.ndarray | None = None
+    pieces: tuple[np.ndarray, ...] = ()
 
     @property
     def groupings(self) -> tuple[np.ndarray, ...]:
         """The groupings to try, in order, each only if the one before failed."""
-        return tuple(g for g in (self.mask, self.alternative, self.regrouped) if g is not None)
+        return tuple(g for g in (self.mask, self.alternative, self.regrouped) if g is not None) + self.pieces
+
+    def guessed(self, grouping: np.ndarray) -> bool:
+        """Whether `grouping` is a guess at the part's extent that neither algorithm made (`regrouped`, a piece):
+        a pose found from it is taken only where the scan agrees with it surely. A piece may be part of a part
+        only, and a pose that fits it can be far off the part (development bracket pile-0002 of seeds 600000: a
+        piece of 1 095 of a bracket's 1 467 px fitted 46 mm off, accepted at 0.84)."""
+        return grouping is self.regrouped or any(grouping is piece for piece in self.pieces)
 
     def judged(self, grouping: np.ndarray) -> np.ndarray:
         """The pixels a pose found from `grouping` must explain: it, and the thin faces its edges ate
         (`regrouped`), which a bracket's leg turned down into the pile leaves unexplained where the scan shows
-        it standing up."""
-        return grouping if self.regrouped is None else grouping | self.regrouped
+        it standing up; a piece (`pieces`) only itself, the rest of the grouping being another part."""
+        if self.regrouped is None or any(grouping is piece for piece in self.pieces):
+            return grouping
+        return grouping | self.regrouped
 
     @property
     def area_px(self) -> int:
@@ -431,6 +452,56 @@ def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_lab
     return grown if (grown & ~chosen).sum() >= min_label_px else None
 
 
+def split_at_necks(mask: np.ndarray, neck_fraction: float, min_piece_px: int,
+                   max_piece_px: int | None = None) -> list[np.ndarray]:
+    """The pieces `mask` falls into where it narrows to less than `neck_fraction` of its widest.
+
+    Watershed of the distance to the mask's outline, from the cores where that distance exceeds `neck_fraction`
+    of its largest (scikit-image's way of parting touching objects): each core grows back over the mask until
+    it meets another's, so a neck is cut where it is narrowest. A part's own outline seldom narrows so (a
+    bracket's leg, a plate, a channel's web); two parts that touch at one height along a short stretch do.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+    neck_fraction : float
+        In (0, 1).
+    min_piece_px : int
+        Pieces smaller than this are left out (the mask's corners, a neighbour's sliver)...
+    max_piece_px : int, optional
+        ...and so are pieces larger than this (no part covers as much).
+
+    Returns
+    -------
+    list of (H, W) bool ndarray
+        The pieces, in the order of their cores (raster order); empty where the mask falls into fewer than two
+        pieces as large as `min_piece_px`.
+    """
+    from skimage.segmentation import watershed
+
+    if not mask.any():
+        return []
+    window = compiled.bounding_window(mask, 1)
+    local = mask[window]
+    distance = ndimage.distance_transform_edt(local)
+    cores, count = compiled.label(distance > neck_fraction * distance.max(), connectivity=8)
+    if count < 2:
+        return []
+    parted = watershed(-distance, cores, mask=local)
+    areas = np.bincount(parted.ravel(), minlength=count + 1)
+    if (areas[1:] >= min_piece_px).sum() < 2:
+        return []
+    kept = areas >= min_piece_px
+    if max_piece_px is not None:
+        kept &= areas <= max_piece_px
+    pieces = []
+    for label in np.flatnonzero(kept[1:]) + 1:
+        piece = np.zeros(mask.shape, bool)
+        piece[window] = parted == label
+        pieces.append(piece)
+    return pieces
+
+
 def beyond_window(labels: np.ndarray, window: tuple[slice, slice], shape: tuple[int, int]) -> np.ndarray:
     """Labels of the crop window that run on beyond it (they touch a side of the window inside the scan).
 
@@ -529,10 +600,14 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
     regrouped = regroup(chosen, fine_all, local, config.fragment_area_px)
-    return Candidate(_in_scan(chosen, local, window, usable.shape, config), algorithm, float(top), window,
+    mask = _in_scan(chosen, local, window, usable.shape, config)
+    pieces = split_at_necks(mask, config.neck_fraction, config.min_area_px, config.max_area_px)
+    pieces.sort(key=lambda piece: -np.nanmax(np.where(piece, usable, -np.inf)))   # highest first, stably
+    return Candidate(mask, algorithm, float(top), window,
                      alternative=None if alternative is None
                      else _in_scan(alternative, local, window, usable.shape, config),
-                     regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config))
+                     regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config),
+                     pieces=tuple(pieces))
 
 
 def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:
@@ -578,4 +653,4 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge",
            "continuous_components", "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops",
-           "regroup", "segment_topmost", "wide_surfaces"]
+           "regroup", "segment_topmost", "split_at_necks", "wide_surfaces"]

@@ -627,6 +627,28 @@ def test_the_topmost_grouping_of_touching_brackets_is_no_larger_than_a_bracket()
     assert candidate.mask.sum() <= locator.config.segment.max_area_px
 
 
+def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_of_their_label():
+    # the only free bracket of a crowded bin touches a covered one where both lie at one height: algorithm 1 took
+    # the two for one label of a part's size, no template matched it whole, and all of it was set aside (bracket
+    # crowded-0001 of seeds 800000, simulated here as the benchmark does: no pick). Their label narrows where they
+    # touch, and the piece cut there is the free bracket
+    from scanner.scene import instance_labels
+
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 802001)
+    free = next(r["id"] for r in scene.truth["instances"] if r["pickable"])
+    seen = instance_labels(bracket, np.array([r["pose"] for r in scene.truth["instances"]]), Calibration()) == free
+    locator = coarse_locator(bracket, STEP_DEG["bracket"])
+    result = locator.locate(scene.scan)
+    holding = next(c for c in result.candidates if (c.mask & seen).sum() > 0.5 * seen.sum())
+    assert (holding.mask & ~seen).sum() > (holding.mask & seen).sum()  # the label holds more of the others
+    piece = next(p for p in holding.pieces if (p & seen).any())
+    assert (piece & seen).sum() > 0.9 * (holding.mask & seen).sum() and (piece & seen).sum() > 0.6 * piece.sum()
+    match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, locator.database.mesh_vertices,
+                       locator.database.mesh_symmetry)
+    assert match.instance == free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
+
+
 def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
     # a lying dowel's side tells ICP nothing about where it lies along its axis, and neither end of a pose off along
     # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge

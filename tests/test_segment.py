@@ -12,7 +12,7 @@ from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.segment import (Regions, SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge,
                                   crop_window, cut_below, depth_edges, label_regions, oversized_tops,
-                                  reclaim_edges, segment_topmost)
+                                  reclaim_edges, segment_topmost, split_at_necks)
 from scanner.calibration import Calibration
 from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
@@ -480,6 +480,45 @@ def test_reclaim_edges_equals_the_whole_array_reference_on_random_maps():
         for pixels in (1, 2, 3):
             np.testing.assert_array_equal(reclaim_edges(mask, heights, 1.0, pixels),
                                           _rolled_reclaim(mask, heights, 1.0, pixels))
+
+
+# -- split_at_necks ------------------------------------------------------------------------------------------------
+def _discs(*discs, shape=(80, 120)):
+    """(mask, [disc masks]) of discs given as (row, col, radius) px."""
+    rows, cols = np.ogrid[:shape[0], :shape[1]]
+    each = [(rows - r) ** 2 + (cols - c) ** 2 <= radius ** 2 for r, c, radius in discs]
+    return np.logical_or.reduce(each), each
+
+
+def test_split_at_necks_parts_two_discs_joined_by_a_narrow_bridge_where_it_is_narrowest():
+    mask, (left, right) = _discs((40, 30, 16), (40, 85, 16))
+    mask[38:43, 30:86] = True                           # a 5 px bridge between them
+    pieces = split_at_necks(mask, 0.5, 100)
+    assert len(pieces) == 2
+    np.testing.assert_array_equal(np.logical_or.reduce(pieces), mask)
+    assert not (pieces[0] & pieces[1]).any()
+    first, second = (pieces[0], pieces[1]) if pieces[0][40, 30] else (pieces[1], pieces[0])
+    assert (first & left).sum() == left.sum() and (second & right).sum() == right.sum()
+    # each keeps half the bridge: the cut lies at its middle, 27 or 28 px from either centre
+    assert abs(int((first & ~left).sum()) - int((second & ~right).sum())) <= 5
+
+
+def test_split_at_necks_leaves_a_part_without_a_neck_whole():
+    disc, _ = _discs((40, 60, 20))
+    plate = np.zeros((80, 120), bool)
+    plate[10:70, 20:100] = True
+    plate[20:30, 70:80] = False                         # a hole near one side narrows it, but not to a neck
+    for mask in (disc, plate, np.zeros((80, 120), bool)):
+        assert split_at_necks(mask, 0.5, 100) == []
+
+
+def test_split_at_necks_leaves_out_pieces_smaller_than_asked_and_a_split_into_one_piece():
+    mask, _ = _discs((40, 30, 16), (40, 70, 6))
+    mask[39:42, 30:70] = True
+    assert len(split_at_necks(mask, 0.3, 50)) == 2      # the small disc is a piece of 113 px...
+    assert split_at_necks(mask, 0.3, 200) == []         # ...which is too small: one piece is no split
+    pieces = split_at_necks(mask, 0.3, 50, max_piece_px=500)
+    assert len(pieces) == 1 and pieces[0].sum() < 200   # the large one is more than a part: the small one is left
 
 
 # -- segment_topmost on scans -------------------------------------------------------------------------------------------
