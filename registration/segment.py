@@ -19,7 +19,9 @@ thesis's pixel counts (400-800 px, 30 px, 50 px) were these values for one bolt 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -142,10 +144,8 @@ class Candidate:
         The grouping with the thin faces above it that its own depth edges ate
         (`regroup`): a U-channel's two walls beside its web, a bracket's leg standing up
         from the leg that lies flat. None where edges ate nothing above the grouping.
-    pieces : tuple of (H, W) bool ndarray
-        The pieces `mask` falls into at its necks (`split_at_necks`), highest first: two
-        parts that touch at one height make one label, and neither matches it whole.
-        Empty where it has no neck.
+    split : callable, optional
+        Makes `pieces`, the first time they are asked for.
     """
 
     mask: np.ndarray
@@ -154,25 +154,34 @@ class Candidate:
     window: tuple[slice, slice]
     alternative: np.ndarray | None = None
     regrouped: np.ndarray | None = None
-    pieces: tuple[np.ndarray, ...] = ()
+    split: Callable[[], tuple[np.ndarray, ...]] | None = field(default=None, repr=False, compare=False)
+
+    @cached_property
+    def pieces(self) -> tuple[np.ndarray, ...]:
+        """(H, W) bool ndarrays: the pieces `mask` falls into at its necks (`split_at_necks`), highest first; two
+        parts that touch at one height make one label, and neither matches it whole. Empty where it has no neck.
+        Made when first asked for: most candidates never need them."""
+        return () if self.split is None else self.split()
 
     @property
-    def groupings(self) -> tuple[np.ndarray, ...]:
-        """The groupings to try, in order, each only if the one before failed."""
-        return tuple(g for g in (self.mask, self.alternative, self.regrouped) if g is not None) + self.pieces
+    def groupings(self) -> Iterator[np.ndarray]:
+        """The groupings to try, in order, each only if the one before failed: `mask`, `alternative`,
+        `regrouped`, and the `pieces`."""
+        yield from (g for g in (self.mask, self.alternative, self.regrouped) if g is not None)
+        yield from self.pieces
 
     def guessed(self, grouping: np.ndarray) -> bool:
         """Whether `grouping` is a guess at the part's extent that neither algorithm made (`regrouped`, a piece):
         a pose found from it is taken only where the scan agrees with it surely. A piece may be part of a part
         only, and a pose that fits it can be far off the part (development bracket pile-0002 of seeds 600000: a
         piece of 1 095 of a bracket's 1 467 px fitted 46 mm off, accepted at 0.84)."""
-        return grouping is self.regrouped or any(grouping is piece for piece in self.pieces)
+        return grouping is not self.mask and grouping is not self.alternative
 
     def judged(self, grouping: np.ndarray) -> np.ndarray:
         """The pixels a pose found from `grouping` must explain: it, and the thin faces its edges ate
         (`regrouped`), which a bracket's leg turned down into the pile leaves unexplained where the scan shows
         it standing up; a piece (`pieces`) only itself, the rest of the grouping being another part."""
-        if self.regrouped is None or any(grouping is piece for piece in self.pieces):
+        if self.regrouped is None or self.guessed(grouping):
             return grouping
         return grouping | self.regrouped
 
@@ -601,13 +610,16 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
     regrouped = regroup(chosen, fine_all, local, config.fragment_area_px)
     mask = _in_scan(chosen, local, window, usable.shape, config)
-    pieces = split_at_necks(mask, config.neck_fraction, config.min_area_px, config.max_area_px)
-    pieces.sort(key=lambda piece: -np.nanmax(np.where(piece, usable, -np.inf)))   # highest first, stably
+
+    def split() -> tuple[np.ndarray, ...]:
+        pieces = split_at_necks(mask, config.neck_fraction, config.min_area_px, config.max_area_px)
+        return tuple(sorted(pieces, key=lambda piece: -np.nanmax(np.where(piece, usable, -np.inf))))  # highest first
+
     return Candidate(mask, algorithm, float(top), window,
                      alternative=None if alternative is None
                      else _in_scan(alternative, local, window, usable.shape, config),
                      regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config),
-                     pieces=tuple(pieces))
+                     split=split)
 
 
 def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:

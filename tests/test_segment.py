@@ -683,7 +683,7 @@ def test_a_channel_open_side_up_is_regrouped_with_the_walls_its_edges_ate():
     assert candidate.algorithm == 2 and (candidate.mask & walls).sum() < 0.2 * walls.sum()
     assert candidate.regrouped is not None and (candidate.regrouped & walls).sum() > 0.8 * walls.sum()
     assert (candidate.regrouped & ~seen).sum() < 0.02 * candidate.regrouped.sum()
-    assert candidate.groupings[-1] is candidate.regrouped
+    assert list(candidate.groupings)[-1 - len(candidate.pieces)] is candidate.regrouped
 
 
 def _channel_database():
