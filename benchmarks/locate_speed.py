@@ -9,8 +9,12 @@
    the table gives the median, 90th percentile and maximum over scans, the split by
    stage, the thread CPU time beside the wall time, and the Python function calls per
    scan (cProfile's count, one extra run). With ``--baseline`` the same scans are timed
-   in the same run by an older checkout of binpick (a subprocess with that checkout
-   first on its path), and the ratio is given.
+   in the same run by an older checkout of binpick, and the ratio is given: each part is
+   timed by the two checkouts in turns, each in its own subprocess (this checkout, the
+   baseline, the baseline, this checkout), and each scan's fastest of its checkout's two
+   turns kept, so that a quiet or a loaded spell of the machine falls on both alike
+   (timed one after the other, the same code's ratio swung from 0.59 to 0.67 between two
+   runs).
 2. The coarse search (step 1 of `registration.rough`, the part that grows with the
    database) against the number of templates: the plate's templates (no symmetry, 79 x
    79 px) taken 1 000, 5 000 and 20 000 at a time, and 50 000 by repeating them, on the
@@ -135,14 +139,33 @@ def measure_parts(names: list[str], count: int, repeats: int) -> dict:
     return measured
 
 
-def measure_baseline(checkout: Path, names: list[str], count: int, repeats: int) -> dict:
-    """The same measurement by another checkout of binpick, in a subprocess with it first on the path."""
+def measure_checkout(checkout: Path, names: list[str], count: int, repeats: int) -> dict:
+    """`measure_parts` by a checkout of binpick, in a subprocess with it first on the path."""
     env = dict(os.environ, BINPICK_LIBRARY=str(checkout), PYTHONPATH=str(checkout), OMP_NUM_THREADS="1",
                OPENBLAS_NUM_THREADS="1")
     command = [sys.executable, str(Path(__file__).resolve()), "--time-only", "--parts", ",".join(names),
                "--scans", str(count), "--repeats", str(repeats)]
     done = subprocess.run(command, env=env, cwd=checkout, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def fastest_turns(turns: list[dict]) -> dict:
+    """One part's measurement from several turns of the same checkout: each scan's fastest run."""
+    rows = [min(runs, key=lambda run: run["total"]) for runs in zip(*(turn["rows"] for turn in turns))]
+    return {"templates": turns[0]["templates"], "rows": rows}
+
+
+def measure_in_turns(checkout: Path, baseline: Path, names: list[str], count: int,
+                     repeats: int) -> tuple[dict, dict]:
+    """Each part timed by `checkout` and `baseline` in turns (A B B A, each in a subprocess): (measured, baseline)."""
+    measured, before = {}, {}
+    for name in names:
+        turns = {checkout: [], baseline: []}
+        for which in (checkout, baseline, baseline, checkout):
+            turns[which].append(measure_checkout(which, [name], count, repeats)[name])
+        measured[name], before[name] = fastest_turns(turns[checkout]), fastest_turns(turns[baseline])
+        print(f"{name}: {summary(measured[name]['rows'])}; before: {summary(before[name]['rows'])}", flush=True)
+    return measured, before
 
 
 # -- 2. the coarse search against the number of templates --------------------------------------------------------------
@@ -317,11 +340,14 @@ def main(argv=None) -> int:
     names = args.parts.split(",")
 
     pin_one_thread()
-    measured = measure_parts(names, args.scans, args.repeats)
+    if args.baseline:
+        measured, baseline = measure_in_turns(Path(__file__).resolve().parents[1], Path(args.baseline), names,
+                                              args.scans, args.repeats)
+    else:
+        measured, baseline = measure_parts(names, args.scans, args.repeats), None
     if args.time_only:
         print(json.dumps(measured))
         return 0
-    baseline = measure_baseline(Path(args.baseline), names, args.scans, args.repeats) if args.baseline else None
     sections = [
         f"Per part: {args.scans} scans each (the bolt: the `thesis` scene set, seed 5000; the zoo's parts: the pile "
         f"scenes of benchmarks/parts.py from seed {ZOO_SEED}), every thread pool pinned to one thread, each scan "
@@ -333,7 +359,8 @@ def main(argv=None) -> int:
     ]
     if baseline:
         sections.append(f"Before: the same scans timed in the same run by the checkout at `{args.baseline}` "
-                        f"({baseline_commit(Path(args.baseline))}).")
+                        f"({baseline_commit(Path(args.baseline))}), each part by both checkouts in turns (this one, "
+                        "the baseline, the baseline, this one; each in a subprocess), each scan's fastest turn kept.")
     if not args.no_scaling:
         rows = measure_scaling(args.scans, args.repeats)
         scaling_plot(rows, RESULTS / "locate_speed.png")
