@@ -49,10 +49,10 @@ SENSOR = IVC3DConfig(camera_side=-1, triangulation_angle_deg=25.0, noise_sigma_m
 RIM_MM = 12.0
 # Development used seeds 100-999 and, for the bracket, the plate and the channel, report runs from 70000, 80000,
 # 90000, 110000, 120000 and 130000 whose misses were then read (December 2026); the report runs on seeds from 140000,
-# each read after it was reported (140000-180000 and 300000-700000 are development now). A report's part seeds run from
+# each read after it was reported (140000-180000 and 300000-800000 are development now). A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 800000
+REPORT_SEED = 900000
 
 
 @dataclass(frozen=True)
