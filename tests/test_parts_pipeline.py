@@ -649,6 +649,32 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
     assert match.instance == free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
+@pytest.mark.xfail(strict=True, reason="BUG: registration/refine.py leaves a channel lying on its back, its flat web "
+                   "telling ICP nothing along the floor, where align_outline puts it: 1.3-1.4 mm along its length, one "
+                   "end in a neighbour's shadow and the other beside missing data (the scan agrees with it at 0.96-0.97, "
+                   "with the truth at 0.993); slide_to_agree, which finds the shift the scan agrees with most, slides "
+                   "only along one weak direction, and the web leaves two (channel seq00-0002 of seeds 900000 at "
+                   "build-db's defaults: picked 1.42 mm off at 0.96, 2026-12-22)")
+def test_a_channel_on_its_back_started_off_along_the_floor_is_refined_to_where_the_scan_agrees():
+    from benchmarks.parts import SCENE_SETS
+    from scanner.scene import simulate_sequence
+
+    channel = zoo_part("channel")
+    sequence = SCENE_SETS["sequence"]
+    scene = next(s for s in simulate_sequence(924000, sequence.config(sequence.parts), channel)
+                 if s.name.endswith("2"))
+    truth = np.asarray(scene.truth["instances"][4]["pose"])
+    assert truth[2, 2] < -0.99                                            # on its back: the web on top, flat
+    locator = coarse_locator(channel, STEP_DEG["channel"])
+    state = locator.prepare(scene.scan)
+    start = truth.copy()
+    start[:3, 3] += (-0.42, 1.64, -0.02)                                  # where build-db's database put it
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    assert refined.unobserved == 2
+    assert locator.verdict(state, truth).confidence > locator.verdict(state, refined.pose).confidence
+    assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
 def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
     # a lying dowel's side tells ICP nothing about where it lies along its axis, and neither end of a pose off along
     # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge
