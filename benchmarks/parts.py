@@ -1,6 +1,6 @@
 """The first pick for every part of the zoo, over scene sets a user meets.
 
-    .venv/bin/python benchmarks/parts.py [--parts bolt,nut,...] [--sets pile,rim,...] [--count 20] [--seed 800000]
+    .venv/bin/python benchmarks/parts.py [--parts bolt,nut,...] [--sets pile,rim,...] [--count 20] [--seed 900000]
     .venv/bin/python benchmarks/parts.py --model part.stl --sets pile --count 10 --seed 100 --verbose  # develop
 
 Scenes are simulated independently of binpick's own settings as the issue tried them:
