@@ -537,6 +537,17 @@ def benchmark_scene(part, set_name: str, seed: int):
     return next(simulate_piles(1, seed=seed, config=scene_set.config(scene_set.parts), part=part))
 
 
+def benchmark_sequence_scene(part, seed: int, index: int):
+    """Scan `index` of a `benchmarks/parts.py` sequence whose first seed is `seed` (`part_seed`), simulated as the
+    benchmark does (its sequence k is seed S + k; this is sequence 0)."""
+    from benchmarks.parts import SCENE_SETS
+    from scanner.scene import simulate_sequence
+
+    sequence = SCENE_SETS["sequence"]
+    return next(s for s in simulate_sequence(seed, sequence.config(sequence.parts), part)
+                if s.name.endswith(f"{index:04d}"))
+
+
 def coarse_locator(part, step_deg: float) -> Locator:
     """A locator on a database of `part` far coarser than build-db's, for tests of what follows the search."""
     return Locator(build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=step_deg), part_name=part.name))
@@ -632,12 +643,10 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
     # the two for one label of a part's size, no template matched it whole, and all of it was set aside (bracket
     # crowded-0001 of seeds 800000, simulated here as the benchmark does: no pick). Their label narrows where they
     # touch, and the piece cut there is the free bracket
-    from scanner.scene import instance_labels
-
     bracket = zoo_part("bracket")
     scene = benchmark_scene(bracket, "crowded", 802001)
     free = next(r["id"] for r in scene.truth["instances"] if r["pickable"])
-    seen = instance_labels(bracket, np.array([r["pose"] for r in scene.truth["instances"]]), Calibration()) == free
+    seen = (scene.virtual.hit_id == free) & scene.virtual.measured
     locator = coarse_locator(bracket, STEP_DEG["bracket"])
     result = locator.locate(scene.scan)
     holding = next(c for c in result.candidates if (c.mask & seen).sum() > 0.5 * seen.sum())
@@ -656,13 +665,8 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
                    "only along one weak direction, and the web leaves two (channel seq00-0002 of seeds 900000 at "
                    "build-db's defaults: picked 1.42 mm off at 0.96, 2026-12-22)")
 def test_a_channel_on_its_back_started_off_along_the_floor_is_refined_to_where_the_scan_agrees():
-    from benchmarks.parts import SCENE_SETS
-    from scanner.scene import simulate_sequence
-
     channel = zoo_part("channel")
-    sequence = SCENE_SETS["sequence"]
-    scene = next(s for s in simulate_sequence(924000, sequence.config(sequence.parts), channel)
-                 if s.name.endswith("2"))
+    scene = benchmark_sequence_scene(channel, 924000, 2)
     truth = np.asarray(scene.truth["instances"][4]["pose"])
     assert truth[2, 2] < -0.99                                            # on its back: the web on top, flat
     locator = coarse_locator(channel, STEP_DEG["channel"])
@@ -680,12 +684,8 @@ def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_
     # it agrees with the scan (one end on the dowel's shadow, the other inside its scan), so the outline had no edge
     # to lay them on: picked 1.9 mm off at 0.93 (dowel seq00-0002 of seeds 600000, simulated here as the benchmark
     # does)
-    from benchmarks.parts import SCENE_SETS
-    from scanner.scene import simulate_sequence
-
     dowel = zoo_part("dowel")
-    sequence = SCENE_SETS["sequence"]
-    scene = next(s for s in simulate_sequence(644000, sequence.config(sequence.parts), dowel) if s.name.endswith("2"))
+    scene = benchmark_sequence_scene(dowel, 644000, 2)
     truth = np.asarray(scene.truth["instances"][0]["pose"])
     database = build_database(dowel.mesh, Calibration(), DatabaseConfig(step_deg=STEP_DEG["dowel"]),
                               part_name="dowel")
