@@ -498,13 +498,13 @@ def split_at_necks(mask: np.ndarray, neck_fraction: float, min_piece_px: int,
         return []
     parted = watershed(-distance, cores, mask=local)
     areas = np.bincount(parted.ravel(), minlength=count + 1)
-    if (areas[1:] >= min_piece_px).sum() < 2:
+    large = areas >= min_piece_px
+    large[0] = False                                    # the window round the mask
+    if large.sum() < 2:
         return []
-    kept = areas >= min_piece_px
-    if max_piece_px is not None:
-        kept &= areas <= max_piece_px
+    kept = large if max_piece_px is None else large & (areas <= max_piece_px)
     pieces = []
-    for label in np.flatnonzero(kept[1:]) + 1:
+    for label in np.flatnonzero(kept):
         piece = np.zeros(mask.shape, bool)
         piece[window] = parted == label
         pieces.append(piece)
