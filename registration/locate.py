@@ -367,8 +367,6 @@ class Locator:
                 (result.picks if accepted else result.rejected).append(estimate)
             state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
                             self.config.source_margin_px)
-            if candidate.passed_over is not None:  # edges and fragments: no margin, which would eat into a part
-                state.set_aside(candidate.passed_over, 0)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
         # top down as found, but a pick that may lie under something comes after those that do not

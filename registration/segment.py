@@ -146,10 +146,6 @@ class Candidate:
         from the leg that lies flat. None where edges ate nothing above the grouping.
     split : callable, optional
         Makes `pieces`, the first time they are asked for.
-    passed_over : (H, W) bool ndarray or None
-        Where no grouping holds the top the window was centred on, the pixels above them
-        that neither algorithm can take (`passed_over_top`): set aside with the candidate,
-        so that the next window is centred elsewhere.
     """
 
     mask: np.ndarray
@@ -158,7 +154,6 @@ class Candidate:
     window: tuple[slice, slice]
     alternative: np.ndarray | None = None
     regrouped: np.ndarray | None = None
-    passed_over: np.ndarray | None = None
     split: Callable[[], tuple[np.ndarray, ...]] | None = field(default=None, repr=False, compare=False)
 
     @cached_property
@@ -615,8 +610,6 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
     regrouped = regroup(chosen, fine_all, local, config.fragment_area_px)
     mask = _in_scan(chosen, local, window, usable.shape, config)
-    passed = passed_over_top(local, labels, fine_all, (peak[0] - window[0].start, peak[1] - window[1].start),
-                             [g for g in (chosen, alternative) if g is not None], config)
 
     def split() -> tuple[np.ndarray, ...]:
         pieces = split_at_necks(mask, config.neck_fraction, config.min_area_px, config.max_area_px)
@@ -626,60 +619,13 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
                      alternative=None if alternative is None
                      else _in_scan(alternative, local, window, usable.shape, config),
                      regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config),
-                     split=split,
-                     passed_over=None if passed is None else _placed(passed, window, usable.shape))
-
-
-def passed_over_top(local: np.ndarray, labels: np.ndarray, fine: np.ndarray, peak: tuple[int, int],
-                    groupings: list[np.ndarray], config: SegmentConfig) -> np.ndarray | None:
-    """The pixels of the window above its groupings that neither algorithm can take, where the window's peak is
-    one of them; else None.
-
-    The top of a part that lies under others can be depth edges and fragments: labels
-    too small to be a part (algorithm 1) or to be joined at all (algorithm 2). Algorithm 2
-    then makes its part of other labels in the window, and while those pixels stay, every
-    next window is centred on them again: development channel rim-0003 of seeds 900000
-    looked at six candidates in one window centred on an edge pixel, none holding it (two
-    of them patches of the floor enclosed by parts), and never reached the two free
-    channels beside it, the higher one cut by the window's edge. Only pixels higher than
-    every grouping's are passed over, and none of a label either algorithm could take (a
-    part's label cut by the window, parts touching in one label too large for either) nor
-    of its outline.
-
-    Parameters
-    ----------
-    local : (h, w) ndarray
-        The window's heights (NaN where cut away).
-    labels, fine : (h, w) int ndarray
-        The window's labels at the edge step of algorithm 1 and at the finer one of algorithm 2.
-    peak : (int, int)
-        The window's highest pixel, in the window.
-    groupings : list of (h, w) bool ndarray
-        The groupings the algorithms made (not `regroup`'s, which takes in edge pixels).
-    config : SegmentConfig
-    """
-    held = np.logical_or.reduce(groupings)
-    highest = float(np.nanmax(np.where(held, local, np.nan))) if held.any() else -np.inf
-    coarse_area, fine_area = np.bincount(labels.ravel()), np.bincount(fine.ravel())
-    coarse_area[0] = fine_area[0] = 0  # edges belong to no label
-    takeable = ((coarse_area[labels] >= config.min_area_px) | (fine_area[fine] >= config.fragment_area_px)) & \
-        (labels > 0)
-    # a label's outline, which edges ate and `reclaim_edges` gives back to it, is its own
-    outlined = reclaim_edges(held | takeable, local, config.fine_edge_jump_mm)
-    with np.errstate(invalid="ignore"):
-        passed = (local > highest) & ~outlined
-    return passed if passed[peak] else None
+                     split=split)
 
 
 def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:
     """A mask of the crop window as a mask of the whole scan, its outline reclaimed from the edges."""
-    return _placed(reclaim_edges(chosen, local, config.fine_edge_jump_mm), window, shape)
-
-
-def _placed(local_mask: np.ndarray, window, shape) -> np.ndarray:
-    """A mask of the crop window as a mask of the whole scan."""
     mask = np.zeros(shape, bool)
-    mask[window] = local_mask
+    mask[window] = reclaim_edges(chosen, local, config.fine_edge_jump_mm)
     return mask
 
 

@@ -521,33 +521,6 @@ def test_split_at_necks_leaves_out_pieces_smaller_than_asked_and_a_split_into_on
     assert len(pieces) == 1 and pieces[0].sum() < 200   # the large one is more than a part: the small one is left
 
 
-# -- passed over tops -----------------------------------------------------------------------------------------------
-def _fragment_above_a_block(fragment_px: int) -> np.ndarray:
-    """A floor at 0 mm; a block at 10 mm of 400 px; a block at 15 mm cut by the window's edge; and, highest of all, a
-    fragment at 20 mm of `fragment_px` ** 2 px (the top of a part lying under others)."""
-    heights = np.zeros((160, 160))
-    heights[70:90, 20:40] = 10.0                    # a part-sized block
-    heights[50:70, 100:140] = 15.0                  # a part-sized block the window centred on the fragment cuts
-    heights[60:60 + fragment_px, 60:60 + fragment_px] = 20.0
-    return heights
-
-
-def test_a_top_no_grouping_holds_is_passed_over_with_its_edges_not_the_labels_the_algorithms_can_take(box_config):
-    heights = _fragment_above_a_block(5)
-    candidate = segment_topmost(heights, Calibration(), box_config, max_spike_px=10)
-    assert candidate.algorithm == 2 and candidate.mask.sum() == 400 and candidate.mask[80, 30]
-    passed = candidate.passed_over
-    assert passed[60:65, 60:65].all()               # the fragment, and the edges round it above the block's top
-    assert passed.sum() < 100 and not (passed & (heights < 15.0)).any()
-    assert not passed[50:70, 100:140].any()         # the block cut by the window's edge is a part's label
-
-
-def test_a_top_its_grouping_holds_passes_nothing_over(box_config):
-    heights = _fragment_above_a_block(20)           # 400 px, 256 once edges eat it: a part's label, algorithm 1's
-    candidate = segment_topmost(heights, Calibration(), box_config, max_spike_px=10)
-    assert candidate.algorithm == 1 and candidate.mask[68, 68] and candidate.passed_over is None
-
-
 # -- segment_topmost on scans -------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def segment_config(bolt):
