@@ -1,7 +1,8 @@
 """Segmentation of the topmost part (thesis §3.4, both of its algorithms).
 
     spikes removed ──▶ oversized tops (bin rim, an empty floor) set aside ──▶ true top
-    ──▶ cut below the top ──▶ crop window around the highest point ──▶ depth edges,
+    ──▶ cut below the top ──▶ crop window around the highest point of a surface
+    (not of an edge or a fragment) ──▶ depth edges,
     dilated and bridged ──▶ labels ──▶ algorithm 1: one label of a part's size
                                     └▶ algorithm 2: finer edges; labels running past the
                                        window left out; master label (highest mean),
@@ -43,7 +44,7 @@ class SegmentConfig:
         the whole topmost part stays, however it is tilted.
     window_half_mm : float
         Half the side of the crop window around the highest point (thesis: 25 mm for
-        a 24 mm bolt): the part's diameter.
+        a 24 mm bolt; `surface_peak`): the part's diameter.
     edge_jump_mm : float
         A height step between neighbouring pixels that makes an edge (algorithm 1).
     fine_edge_jump_mm : float
@@ -585,13 +586,13 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     top = lower_virtual_plane(usable, max_spike_px, calibration.z_scale_mm)
     keep = cut_below(usable, top, config.cut_depth_mm)
     peak = np.unravel_index(np.nanargmax(np.where(keep, usable, -np.inf)), usable.shape)
-    window = crop_window(usable.shape, peak, config.window_half_mm, calibration)
-    local = np.where(keep[window], usable[window], np.nan)
+    window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
+    if not _on_surface(peak, window, local, labels, fine, config):  # an edge or a fragment: centre on a surface
+        peak = surface_peak(usable, keep, config)
+        window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
     cut = top - config.cut_depth_mm
 
-    labels = label_regions(local, np.isfinite(local), config.edge_jump_mm)
     one = algorithm_one(labels, local, config)
-    fine = label_regions(local, np.isfinite(local), config.fine_edge_jump_mm)
     fine_all = fine.copy()
     fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
     used = algorithm_two(fine, local, cut, calibration, config)
@@ -620,6 +621,54 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
                      else _in_scan(alternative, local, window, usable.shape, config),
                      regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config),
                      split=split)
+
+
+def _window_at(peak: tuple[int, int], usable: np.ndarray, keep: np.ndarray, config: SegmentConfig,
+               calibration: Calibration) -> tuple[tuple[slice, slice], np.ndarray, np.ndarray, np.ndarray]:
+    """The crop window round `peak`, its kept heights, and its labels at algorithm 1's and algorithm 2's edges."""
+    window = crop_window(usable.shape, peak, config.window_half_mm, calibration)
+    local = np.where(keep[window], usable[window], np.nan)
+    return (window, local, label_regions(local, np.isfinite(local), config.edge_jump_mm),
+            label_regions(local, np.isfinite(local), config.fine_edge_jump_mm))
+
+
+def surface_labels(labels: np.ndarray, fine: np.ndarray, config: SegmentConfig) -> np.ndarray:
+    """(H, W) bool: the pixels of labels either algorithm can take: of algorithm 1 (`labels`) of at least
+    `min_area_px`, or of algorithm 2 (`fine`) of at least `fragment_area_px`."""
+    coarse_area, fine_area = np.bincount(labels.ravel()), np.bincount(fine.ravel())
+    coarse_area[0] = fine_area[0] = 0  # edges belong to no label
+    return (coarse_area[labels] >= config.min_area_px) | (fine_area[fine] >= config.fragment_area_px)
+
+
+def _on_surface(peak: tuple[int, int], window: tuple[slice, slice], local: np.ndarray, labels: np.ndarray,
+                fine: np.ndarray, config: SegmentConfig) -> bool:
+    """Whether the window's peak is a surface's pixel or of its outline: a pixel of `surface_labels` within the
+    two pixels `reclaim_edges` gives back, no lower than a fine edge step for each."""
+    r, c = peak[0] - window[0].start, peak[1] - window[1].start
+    near = (slice(max(0, r - 2), r + 3), slice(max(0, c - 2), c + 3))
+    with np.errstate(invalid="ignore"):
+        close = local[near] >= local[r, c] - 2 * config.fine_edge_jump_mm
+    return bool((surface_labels(labels, fine, config)[near] & close).any())
+
+
+def surface_peak(heights: np.ndarray, keep: np.ndarray, config: SegmentConfig) -> tuple[int, int]:
+    """The highest kept pixel of a surface either algorithm can take (a label of algorithm 1 of at least
+    `min_area_px`, or of algorithm 2 of at least `fragment_area_px`); the highest kept pixel if there is none.
+
+    The thesis centres the window on the highest point. Where that is a depth edge or a
+    fragment, the top of a part lying under others, neither algorithm takes it: algorithm
+    2 makes its part of other labels in the window, and every next window is centred on
+    it again (development channel rim-0003 of seeds 900000: six candidates in one window
+    centred on one edge pixel, two of them patches of the floor enclosed by parts, and
+    the two free channels beside it never segmented, the higher one cut by the window's
+    edge). Labelling the whole scan costs a few milliseconds: `segment_topmost` calls this
+    only where the highest pixel is not on a surface of its own window (`_on_surface`).
+    """
+    kept = np.where(keep, heights, np.nan)
+    surface = surface_labels(label_regions(kept, keep, config.edge_jump_mm),
+                             label_regions(kept, keep, config.fine_edge_jump_mm), config)
+    chosen = surface if surface.any() else keep
+    return np.unravel_index(np.argmax(np.where(chosen, kept, -np.inf)), heights.shape)
 
 
 def _in_scan(chosen: np.ndarray, local: np.ndarray, window, shape, config: SegmentConfig) -> np.ndarray:

@@ -12,7 +12,7 @@ from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.segment import (Regions, SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge,
                                   crop_window, cut_below, depth_edges, label_regions, oversized_tops,
-                                  reclaim_edges, segment_topmost, split_at_necks)
+                                  reclaim_edges, segment_topmost, split_at_necks, surface_peak)
 from scanner.calibration import Calibration
 from scanner.compiled import in_labels
 from scanner.ivc3d import IVC3DConfig
@@ -519,6 +519,32 @@ def test_split_at_necks_leaves_out_pieces_smaller_than_asked_and_a_split_into_on
     assert split_at_necks(mask, 0.3, 200) == []         # ...which is too small: one piece is no split
     pieces = split_at_necks(mask, 0.3, 50, max_piece_px=500)
     assert len(pieces) == 1 and pieces[0].sum() < 200   # the large one is more than a part: the small one is left
+
+
+# -- the window's peak ------------------------------------------------------------------------------------------------
+def _fragment_beside_a_block() -> np.ndarray:
+    """A floor at 0 mm; a block at 10 mm of 400 px; a face rising 2.5 mm a pixel to 17 mm, all depth edges; and,
+    highest of all, a fragment at 20 mm of 25 px (the top of a part lying under others)."""
+    heights = np.zeros((160, 160))
+    heights[70:90, 20:40] = 10.0
+    heights[100:110, 60:63] = 12.0 + 2.5 * np.arange(3)
+    heights[60:65, 120:125] = 20.0
+    return heights
+
+
+def test_surface_peak_is_the_highest_point_of_a_label_the_algorithms_can_take_not_of_edges_or_a_fragment(box_config):
+    heights = _fragment_beside_a_block()
+    keep = np.ones(heights.shape, bool)
+    row, col = surface_peak(heights, keep, box_config)
+    assert 70 <= row < 90 and 20 <= col < 40       # the block, below the fragment and the steep face
+    assert surface_peak(heights, heights > 11.0, box_config) in {(r, c) for r in range(60, 65) for c in range(120, 125)}
+
+
+def test_the_window_is_centred_on_a_surface_and_holds_the_part_beside_a_fragment_higher_up(box_config):
+    # the fragment lies 85 mm from the block: a window centred on it (27 mm to a side) does not reach the block
+    heights = _fragment_beside_a_block()
+    candidate = segment_topmost(heights, Calibration(), box_config, max_spike_px=10)
+    assert candidate.algorithm == 1 and candidate.mask[70:90, 20:40].all() and not candidate.mask[60:65, 120:125].any()
 
 
 # -- segment_topmost on scans -------------------------------------------------------------------------------------------
