@@ -326,7 +326,8 @@ class Locator:
         for _ in range(self.config.max_candidates):
             with timer("segment"):
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
-                                            state.unsegmented(), self.config.spikes.max_spike_px)
+                                            state.unsegmented(), self.config.spikes.max_spike_px,
+                                            centred={c.peak for c in result.candidates})
             if candidate is None:
                 break
             result.candidates.append(candidate)

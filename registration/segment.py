@@ -1,8 +1,8 @@
 """Segmentation of the topmost part (thesis §3.4, both of its algorithms).
 
     spikes removed ──▶ oversized tops (bin rim, an empty floor) set aside ──▶ true top
-    ──▶ cut below the top ──▶ crop window around the highest point of a surface
-    (not of an edge or a fragment) ──▶ depth edges,
+    ──▶ cut below the top ──▶ crop window around the highest point (where that had a
+    window already and is an edge or a fragment: of a surface) ──▶ depth edges,
     dilated and bridged ──▶ labels ──▶ algorithm 1: one label of a part's size
                                     └▶ algorithm 2: finer edges; labels running past the
                                        window left out; master label (highest mean),
@@ -20,7 +20,7 @@ thesis's pixel counts (400-800 px, 30 px, 50 px) were these values for one bolt 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -136,6 +136,8 @@ class Candidate:
         Height of the true top the segmentation started from.
     window : tuple of slice
         The crop window, in scan pixels.
+    peak : (int, int)
+        The pixel (row, col) the window is centred on.
     alternative : (H, W) bool ndarray or None
         Another grouping, to be tried if the first fails: where algorithm 1 found a
         label of a part's size and algorithm 2 would join more fragments to it, that
@@ -153,6 +155,7 @@ class Candidate:
     algorithm: int
     top_mm: float
     window: tuple[slice, slice]
+    peak: tuple[int, int] | None = None
     alternative: np.ndarray | None = None
     regrouped: np.ndarray | None = None
     split: Callable[[], tuple[np.ndarray, ...]] | None = field(default=None, repr=False, compare=False)
@@ -561,7 +564,8 @@ _NEIGHBOURS = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (d
 
 
 def segment_topmost(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
-                    exclude: np.ndarray | None = None, max_spike_px: int = 100) -> Candidate | None:
+                    exclude: np.ndarray | None = None, max_spike_px: int = 100,
+                    centred: Collection[tuple[int, int]] = ()) -> Candidate | None:
     """The topmost part's pixels, following the thesis's two algorithms.
 
     Parameters
@@ -574,6 +578,10 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         Pixels not to consider (outside the region of interest, the bin rim, parts already found).
     max_spike_px : int
         The virtual plane's N, for the true top.
+    centred : collection of (int, int)
+        The pixels earlier windows were centred on (`Candidate.peak`): a highest pixel that
+        is no surface's gets one window; after that, the window is centred on the highest
+        point of a surface (`surface_peak`).
 
     Returns
     -------
@@ -587,7 +595,8 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     keep = cut_below(usable, top, config.cut_depth_mm)
     peak = np.unravel_index(np.nanargmax(np.where(keep, usable, -np.inf)), usable.shape)
     window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
-    if not _on_surface(peak, window, local, labels, fine, config):  # an edge or a fragment: centre on a surface
+    if peak in centred and not _on_surface(peak, window, local, labels, fine, config):
+        # an edge or a fragment whose window gave a candidate already: centre on a surface
         peak = surface_peak(usable, keep, config)
         window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
     cut = top - config.cut_depth_mm
@@ -616,7 +625,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         pieces = split_at_necks(mask, config.neck_fraction, config.min_area_px, config.max_area_px)
         return tuple(sorted(pieces, key=lambda piece: -np.nanmax(np.where(piece, usable, -np.inf))))  # highest first
 
-    return Candidate(mask, algorithm, float(top), window,
+    return Candidate(mask, algorithm, float(top), window, (int(peak[0]), int(peak[1])),
                      alternative=None if alternative is None
                      else _in_scan(alternative, local, window, usable.shape, config),
                      regrouped=None if regrouped is None else _in_scan(regrouped, local, window, usable.shape, config),
@@ -661,8 +670,11 @@ def surface_peak(heights: np.ndarray, keep: np.ndarray, config: SegmentConfig) -
     it again (development channel rim-0003 of seeds 900000: six candidates in one window
     centred on one edge pixel, two of them patches of the floor enclosed by parts, and
     the two free channels beside it never segmented, the higher one cut by the window's
-    edge). Labelling the whole scan costs a few milliseconds: `segment_topmost` calls this
-    only where the highest pixel is not on a surface of its own window (`_on_surface`).
+    edge). Centred on the highest surface at once, though, a window can miss a part whose
+    top is steep and whose labels algorithm 2 joins round that pixel (development bracket
+    crowded-0008 and channel standing-0009 of seeds 900000: right, then no pick), so
+    `segment_topmost` calls this only where such a pixel had its window already, and is
+    not on a surface of its window (`_on_surface`). Labelling the whole scan costs 2 ms.
     """
     kept = np.where(keep, heights, np.nan)
     surface = surface_labels(label_regions(kept, keep, config.edge_jump_mm),

@@ -658,19 +658,21 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
     assert match.instance == free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
-def test_windows_centred_on_surfaces_reach_the_free_channels_beside_the_edges_of_a_covered_one():
+def test_a_window_centred_on_edges_again_is_centred_on_a_surface_and_reaches_the_free_channel_beside_them():
     # the highest pixels of a rim scene are depth edges and fragments of a channel lying under another. Every
     # window was centred on them, algorithm 2 made its part of the labels round them, and six candidates went to
     # covered channels and patches of the floor; the free channel beside them, its label cut by the window's edge,
     # was never segmented, and a covered one was picked (channel rim-0003 of seeds 900000, simulated here as the
-    # benchmark does). Centred on the highest point of a surface, the first window holds the free channel
+    # benchmark does). Once such a pixel has had its window, the next is centred on the highest point of a surface
     channel = zoo_part("channel")
     scene = benchmark_scene(channel, "rim", 921003)
     free = [r["id"] for r in scene.truth["instances"] if r["pickable"]]
     locator = coarse_locator(channel, STEP_DEG["channel"])
     result = locator.locate(scene.scan)
     seen = (scene.virtual.hit_id == free[0]) & scene.virtual.measured
-    assert (result.candidates[0].mask & seen).sum() > 0.8 * seen.sum()
+    holding = next(k for k, c in enumerate(result.candidates) if (c.mask & seen).sum() > 0.8 * seen.sum())
+    assert holding > 0 and scene.virtual.hit_id[result.candidates[holding].peak] == free[0]
+    assert scene.virtual.hit_id[result.candidates[holding - 1].peak] not in free  # the edges' window came first
     match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, locator.database.mesh_vertices,
                        locator.database.mesh_symmetry)
     assert match.instance in free and match.errors["mssd_mm"] < RIGHT_MSSD_MM

@@ -540,11 +540,15 @@ def test_surface_peak_is_the_highest_point_of_a_label_the_algorithms_can_take_no
     assert surface_peak(heights, heights > 11.0, box_config) in {(r, c) for r in range(60, 65) for c in range(120, 125)}
 
 
-def test_the_window_is_centred_on_a_surface_and_holds_the_part_beside_a_fragment_higher_up(box_config):
+def test_a_top_that_is_no_surface_gets_one_window_then_the_window_is_centred_on_a_surface(box_config):
     # the fragment lies 85 mm from the block: a window centred on it (27 mm to a side) does not reach the block
     heights = _fragment_beside_a_block()
-    candidate = segment_topmost(heights, Calibration(), box_config, max_spike_px=10)
-    assert candidate.algorithm == 1 and candidate.mask[70:90, 20:40].all() and not candidate.mask[60:65, 120:125].any()
+    first = segment_topmost(heights, Calibration(), box_config, max_spike_px=10)
+    assert first.peak[0] in range(60, 65) and first.peak[1] in range(120, 125)
+    assert not first.mask[70:90, 20:40].any()      # the thesis's window: round the highest pixel
+    again = segment_topmost(heights, Calibration(), box_config, max_spike_px=10, centred={first.peak})
+    assert again.algorithm == 1 and again.mask[70:90, 20:40].all() and not again.mask[60:65, 120:125].any()
+    assert 70 <= again.peak[0] < 90 and 20 <= again.peak[1] < 40
 
 
 # -- segment_topmost on scans -------------------------------------------------------------------------------------------
