@@ -1,6 +1,6 @@
 """The first pick for every part of the zoo, over scene sets a user meets.
 
-    .venv/bin/python benchmarks/parts.py [--parts bolt,nut,...] [--sets pile,rim,...] [--count 20] [--seed 1000000]
+    .venv/bin/python benchmarks/parts.py [--parts bolt,nut,...] [--sets pile,rim,...] [--count 20] [--seed 1100000]
     .venv/bin/python benchmarks/parts.py --model part.stl --sets pile --count 10 --seed 100 --verbose  # develop
 
 Scenes are simulated independently of binpick's own settings as the issue tried them:
@@ -49,11 +49,11 @@ SENSOR = IVC3DConfig(camera_side=-1, triangulation_angle_deg=25.0, noise_sigma_m
 RIM_MM = 12.0
 # Development used seeds 100-999 and, for the bracket, the plate and the channel, report runs from 70000, 80000,
 # 90000, 110000, 120000 and 130000 whose misses were then read (December 2026); the report runs on seeds from 140000,
-# each read after it was reported (140000-180000 and 300000-900000 are development now; 1000000 is the report of
-# 2026-12-22 after da7ae33, whose channel crowded-0009 and bracket crowded-0003 were read). A report's part seeds run from
+# each read after it was reported (140000-180000 and 300000-1000000 are development now; 1000000 was reported on
+# at da7ae33, then its misses read). A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 1000000
+REPORT_SEED = 1100000
 
 
 @dataclass(frozen=True)
