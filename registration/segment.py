@@ -536,7 +536,11 @@ def beyond_window(labels: np.ndarray, window: tuple[slice, slice], shape: tuple[
     return touching[touching > 0]
 
 
-def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels: int = 2) -> np.ndarray:
+# How far `reclaim_edges` grows a mask back over its outline: the pixel an edge is, and the one its dilation takes.
+RECLAIM_PX = 2
+
+
+def reclaim_edges(mask: np.ndarray, heights: np.ndarray, jump_mm: float, pixels: int = RECLAIM_PX) -> np.ndarray:
     """Grow `mask` back over the pixels that edge dilation took from it.
 
     A pixel joins when it is valid and within `jump_mm` of a neighbour already in the
@@ -652,11 +656,11 @@ def surface_labels(labels: np.ndarray, fine: np.ndarray, config: SegmentConfig) 
 def _on_surface(peak: tuple[int, int], window: tuple[slice, slice], local: np.ndarray, labels: np.ndarray,
                 fine: np.ndarray, config: SegmentConfig) -> bool:
     """Whether the window's peak is a surface's pixel or of its outline: a pixel of `surface_labels` within the
-    two pixels `reclaim_edges` gives back, no lower than a fine edge step for each."""
+    `RECLAIM_PX` pixels `reclaim_edges` gives back, no lower than a fine edge step for each."""
     r, c = peak[0] - window[0].start, peak[1] - window[1].start
-    near = (slice(max(0, r - 2), r + 3), slice(max(0, c - 2), c + 3))
+    near = (slice(max(0, r - RECLAIM_PX), r + RECLAIM_PX + 1), slice(max(0, c - RECLAIM_PX), c + RECLAIM_PX + 1))
     with np.errstate(invalid="ignore"):
-        close = local[near] >= local[r, c] - 2 * config.fine_edge_jump_mm
+        close = local[near] >= local[r, c] - RECLAIM_PX * config.fine_edge_jump_mm
     return bool((surface_labels(labels, fine, config)[near] & close).any())
 
 
@@ -726,4 +730,4 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge",
            "continuous_components", "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops",
-           "regroup", "segment_topmost", "split_at_necks", "wide_surfaces"]
+           "regroup", "segment_topmost", "split_at_necks", "surface_labels", "surface_peak", "wide_surfaces"]
