@@ -292,21 +292,9 @@ def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, ext
     extra_overlap : (K, S) ndarray
         Only if `extra` is given: template mask pixels in `extra`.
     """
-    k, n_s = len(stack), patches.shape[-2]
-    # Centre the scan first: the sums below then stay small, and float32 keeps its digits.
-    level = patches[valid].mean() if valid.any() else 0.0
-    s = np.where(valid, patches - level, 0.0).astype(np.float32)
-    sets = [valid] + ([extra] if extra is not None else [])
-    pixel_sets = np.concatenate([x.astype(np.float32) for x in sets], axis=-2)
-    scan_sets = np.concatenate([s, s * s], axis=-2)
-    if patches.ndim == 2:  # shared placements: two large matrix products
-        counts = exact_product(stack.weights.reshape(3 * k, -1), pixel_sets).reshape(3, k, -1)
-        sums = exact_product(stack.values.reshape(2 * k, -1), scan_sets).reshape(2, k, -1)
-    else:                  # each template's own placements
-        counts = np.einsum("gkp,ksp->gks", stack.weights, pixel_sets)
-        sums = np.einsum("gkp,ksp->gks", stack.values, scan_sets)
-    n, sum_t, sum_t2 = (c[:, :n_s] for c in counts)
-    sum_s, sum_s2, sum_ts = sums[0, :, :n_s], sums[0, :, n_s:], sums[1, :, :n_s]
+    # the sums are `masked_sums`'s, which the compiled `placement_error` takes too: the same matrix products, so the
+    # same bits whatever order of sums the BLAS kernel picks for a product's shape
+    n, sum_t, sum_t2, sum_s, sum_s2, sum_ts = masked_sums(stack, patches, valid)
     with np.errstate(invalid="ignore", divide="ignore"):
         cov = sum_ts - sum_t * sum_s / n
         var_t = sum_t2 - sum_t**2 / n
@@ -315,7 +303,11 @@ def masked_ncc(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, ext
         rms = np.sqrt(np.maximum(var_t + var_s - 2 * cov, 0.0) / n)
     bad = (n < min_overlap) | (var_t <= MIN_VARIANCE * n) | (var_s <= MIN_VARIANCE * n) | ~np.isfinite(ncc)
     result = (np.where(bad, -1.0, ncc), n, np.where(bad, np.inf, rms))
-    return result + (counts[0][:, n_s:],) if extra is not None else result
+    if extra is None:
+        return result
+    extra = extra.astype(np.float32)
+    mask = stack.weights[0]
+    return result + (exact_product(mask, extra) if patches.ndim == 2 else np.einsum("kp,ksp->ks", mask, extra),)
 
 
 def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int],

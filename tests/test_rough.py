@@ -481,7 +481,8 @@ def test_templates_no_placement_allows_get_no_depth_error_and_the_rest_the_same_
     assert np.isfinite(error[:10]).all() and np.isinf(error[10:]).all()
     np.testing.assert_array_equal(error, numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25))
     nowhere = np.zeros_like(candidate)                 # a candidate no template can overlap
-    assert np.isinf(placement_error(stack, patches, valid, nowhere, 0.4, min_iou=0.25)).all() and scored == [10]
+    scored.clear()                                     # (the reference's masked_ncc takes masked_sums too)
+    assert np.isinf(placement_error(stack, patches, valid, nowhere, 0.4, min_iou=0.25)).all() and scored == []
 
 
 def _footprint_error_in_numpy(pixels, window, placed, shape, min_coverage, robust_mm, min_iou):
