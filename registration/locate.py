@@ -21,7 +21,7 @@ from database.store import TemplateDatabase
 from scanner.pile import Bin
 from scanner.scan import Scan, ScanError, organized_points, pixel_coordinates
 from scanner.shadows import Camera, estimate_camera
-from scanner.spikes import SpikeConfig, remove_spikes
+from scanner.spikes import SpikeConfig, continuous_components, remove_spikes, spikes_at_top
 
 from .metrics import mssd, rotation_error_deg
 from .pose import PoseEstimate
@@ -55,7 +55,12 @@ class LocateConfig:
     spikes, segment, rim, rough, refine, verify
         The stages' settings.
     max_candidates : int
-        Parts examined per scan, from the top down.
+        Parts examined per scan, from the top down...
+    doubt_candidates : int
+        ...and this many more where every pick so far is doubtful (`Locator.doubtful`):
+        a free part further down is the safer pick (development bracket pile-0002 of seeds
+        1100000: the six highest parts held no free one, the pick was a bracket 2 % covered;
+        the seventh was free, and picked at 1.00).
     retry_refine_count : int
         A candidate's next grouping (`Candidate.groupings`), tried because the one before
         failed, has this many templates re-scored at full resolution
@@ -79,6 +84,10 @@ class LocateConfig:
         Scan pixels farther than this from the rough model's surface are not given to ICP.
     source_margin_px : int
         ...nor pixels farther than this outside its footprint.
+    floor_clearance_mm : float
+        The search ends where the top of what is left lies within this of the floor: no
+        part lies so low, and what is left is the floor (development bracket crowded-0008
+        of seeds 1100000: four candidates cut out of the floor, 3 s, none a part).
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
@@ -112,6 +121,7 @@ class LocateConfig:
     refine: RefineConfig
     verify: VerifyConfig
     max_candidates: int = 6
+    doubt_candidates: int = 4
     retry_refine_count: int = 64
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
@@ -119,6 +129,7 @@ class LocateConfig:
     bin: Bin | None = None
     source_depth_mm: float = 2.0
     source_margin_px: int = 2
+    floor_clearance_mm: float = 0.5
     floor_percentile: float = 0.5
     check_ambiguity: bool = True
     decisive_mm2: float = 2.5
@@ -146,6 +157,9 @@ class LocateConfig:
                                 max_shift_mm=8 * pitch, max_turn_deg=3 * step),
             verify=VerifyConfig(agree_mm=pitch, differ_mm=4 * pitch),
             source_depth_mm=4 * pitch,
+            # a part's top lies at least its thinnest extent above the floor; the floor's own top (its 101st highest
+            # pixel) a few noise sigmas, well within the scan's agreement with a model
+            floor_clearance_mm=min(thinnest_extent_mm(database.mesh) / 2, 2 * pitch),
         )
         return replace(config, **overrides)
 
@@ -197,6 +211,9 @@ class ScanState:
     beyond : (H, W) bool ndarray or None
         Pixels no part is segmented in, though templates are still compared with them: a
         rim found below the top of the parts (`Locator.look_for_rim`).
+    patches : (labels, n) or None
+        The surface patches of `heights` (`scanner.spikes.continuous_components`), by which
+        spikes are told at each part's top (`Locator.remove_spikes_at_top`).
     """
 
     heights: np.ndarray
@@ -207,6 +224,7 @@ class ScanState:
     floor_mm: float | None = None
     rim_sought: bool = False
     beyond: np.ndarray | None = None
+    patches: tuple[np.ndarray, int] | None = None
 
     def unsegmented(self) -> np.ndarray:
         """(H, W) bool: the pixels no part is segmented in (`exclude`, and `beyond` if any)."""
@@ -323,12 +341,13 @@ class Locator:
         with timer("segment"):
             state = self.prepare(scan)
         result.camera = state.camera
-        for _ in range(self.config.max_candidates):
+        while len(result.candidates) < self.candidate_budget(result):
             with timer("segment"):
+                self.remove_spikes_at_top(state)
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
                                             state.unsegmented(), self.config.spikes.max_spike_px,
                                             centred={c.peak for c in result.candidates})
-            if candidate is None:
+            if candidate is None or self.on_the_floor(state, candidate):
                 break
             result.candidates.append(candidate)
             estimate, accepted = None, False
@@ -394,7 +413,27 @@ class Locator:
             below = remove_spikes(rest, calibration.z_scale_mm, spikes)
             heights = np.where(below.spikes | below.blobs, np.nan, heights)
         camera = self.config.camera or estimate_camera(heights, calibration)
-        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None)
+        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None,
+                         patches=continuous_components(heights, spikes.min_jump_mm))
+
+    def remove_spikes_at_top(self, state: ScanState) -> None:
+        """Remove the spikes above the true top of what is left to segment, as `prepare` did above the scan's.
+
+        A reflection lower than the topmost part survives the scan's spike removal; once
+        the parts above it are set aside it is the top, and the thesis's test (a patch of
+        at most N pixels cut off by a jump, above the virtual plane) tells it from a part
+        there as it does at the scan's top (development bracket pile-0002 of seeds 1100000:
+        a 33 px blob 22 mm above the floor was segmented with the whole floor around it,
+        9 838 px, and searched for a second, one of the six candidates a scan looks at).
+        """
+        if state.patches is None:
+            return
+        usable = np.where(state.unsegmented(), np.nan, state.heights)
+        if np.isfinite(usable).sum() <= self.config.spikes.max_spike_px:
+            return
+        spikes, _ = spikes_at_top(usable, state.patches, self.config.spikes, state.calibration.z_scale_mm)
+        if spikes.any():
+            state.heights = np.where(spikes, np.nan, state.heights)
 
     def floor(self, heights: np.ndarray) -> float:
         """The bin's floor if given, else the scan's lowest surface (a low percentile of its heights)."""
@@ -612,6 +651,16 @@ class Locator:
         """
         doubtful = self.doubtful(pick)
         return doubtful, pick.ambiguous, pick.covered if doubtful else 0.0
+
+    def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
+        """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
+        return state.floor_mm is not None and candidate.top_mm < state.floor_mm + self.config.floor_clearance_mm
+
+    def candidate_budget(self, result: LocateResult) -> int:
+        """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while its
+        picks are all doubtful."""
+        in_doubt = bool(result.picks) and all(self.doubtful(p) for p in result.picks)
+        return self.config.max_candidates + (self.config.doubt_candidates if in_doubt else 0)
 
     def doubtful(self, pick: PoseEstimate) -> bool:
         """Whether something may lie on the pick (covered where seen, shadowed by something higher, or its

@@ -10,6 +10,10 @@ A real surface also pokes a few pixels through the final plane (the top of the
 topmost part); those are told apart from spikes by continuity: a spike is a patch of
 at most N pixels, wholly above the plane, cut off from its surroundings by a height
 jump. The top of a part continues below the plane, so it stays.
+
+A reflection may also stand lower than the parts: it is the top only once the parts
+above it are dealt with, and `spikes_at_top` finds it then, by the same test, on the
+patches of the whole scan.
 """
 
 from __future__ import annotations
@@ -173,9 +177,32 @@ def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeCo
     SpikeResult
     """
     config = config or SpikeConfig()
-    step = config.step_mm or z_scale_mm
     # One labelling serves every round: spikes are patches of their own, so removing some leaves the others as they are.
     labels = continuous_components(heights, config.min_jump_mm)
+    spikes, plane = spikes_at_top(heights, labels, config, z_scale_mm)
+    cleaned = np.where(spikes, np.nan, heights)
+    blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm, labels) & ~spikes
+    cleaned[blobs] = np.nan
+    return SpikeResult(cleaned, spikes, blobs, plane)
+
+
+def spikes_at_top(heights: np.ndarray, labels: tuple[np.ndarray, int], config: SpikeConfig,
+                  z_scale_mm: float = 0.01) -> tuple[np.ndarray, float]:
+    """The spikes that hold the virtual plane above the true top of `heights`, and the true top.
+
+    The plane is lowered (`lower_virtual_plane`); the spikes above it (`find_spikes`) are
+    taken out and it is lowered again, until none stands above it. `labels` is
+    `continuous_components` of the scan: a patch is judged by its size and outline there,
+    so that pixels left out of `heights` since (NaN: a part already dealt with) neither
+    shrink nor cut off a patch.
+
+    Returns
+    -------
+    spikes : (H, W) ndarray of bool
+    top_mm : float
+        The plane's final height.
+    """
+    step = config.step_mm or z_scale_mm
     cleaned = heights.copy()
     spikes = np.zeros(heights.shape, bool)
     plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
@@ -188,6 +215,4 @@ def remove_spikes(heights: np.ndarray, z_scale_mm: float = 0.01, config: SpikeCo
         if not np.isfinite(cleaned).any():
             break
         plane = lower_virtual_plane(cleaned, config.max_spike_px, step)
-    blobs = find_small_blobs(cleaned, config.min_blob_px, config.min_jump_mm, labels) & ~spikes
-    cleaned[blobs] = np.nan
-    return SpikeResult(cleaned, spikes, blobs, plane)
+    return spikes, plane

@@ -195,3 +195,60 @@ def test_piles_once_missed_give_a_free_bolt_at_the_strict_level(bolt, locator, d
     match = match_pick(picks[0].pose, picks[0].rough_pose, scene.truth, database.mesh_vertices, database.symmetry)
     assert match.free
     assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0, match.errors
+
+
+def _one_bolt_scan(bolt, rng: int = 5):
+    """One bolt lying in the small bin, scanned, and a copy of its heights to draw on."""
+    from poses import lying_pose
+
+    pose = lying_pose(bolt.mesh, 40.0, 45.0, yaw_deg=30.0, floor=SMALL_BIN.floor_z_mm)
+    scene = scan_pile(bolt, pose[None], SceneConfig(bin=SMALL_BIN), rng=rng)
+    return pose, scene.scan, scene.scan.heights.copy()
+
+
+def test_a_spike_blob_lower_than_the_top_is_removed_once_it_is_the_top(bolt, locator):
+    # development bracket pile-0002 of seeds 1100000: a 33 px reflection 22 mm above the floor, lower than the parts,
+    # survived the scan's spike removal and, once the parts above it were set aside, was segmented with the floor
+    # around it and searched, one of the scan's six candidates
+    pose, scan, heights = _one_bolt_scan(bolt)
+    blob = np.zeros(heights.shape, bool)
+    blob[150:157, 150:155] = True                       # 35 px, 8 mm above the floor: below the bolt's top
+    heights[blob] = SMALL_BIN.floor_z_mm + 8.0 + np.random.default_rng(0).normal(0.0, 0.3, blob.sum())
+    result = Locator(locator.database, replace(locator.config, max_picks=2)).locate(
+        Scan(heights, scan.calibration, "blob.png"))
+    assert result.picks and np.linalg.norm(result.picks[0].pose[:3, 3] - pose[:3, 3]) < 0.5
+    assert not any((c.mask & blob).any() for c in result.candidates)
+
+
+def test_no_candidate_is_cut_out_of_the_floor(bolt, locator):
+    # development bracket crowded-0008 of seeds 1100000: below the parts, four candidates were pieces of the floor,
+    # cut apart by shadows, each searched (3 s), none a part
+    pose, scan, heights = _one_bolt_scan(bolt)
+    heights[:, 120::15] = np.nan                        # the floor beside the bolt in pieces of 14 x 14 px
+    heights[::15, 120:] = np.nan
+    result = Locator(locator.database, replace(locator.config, max_picks=2)).locate(
+        Scan(heights, scan.calibration, "floor.png"))
+    assert result.picks and np.linalg.norm(result.picks[0].pose[:3, 3] - pose[:3, 3]) < 0.5
+    assert len(result.candidates) == 1
+
+
+def test_a_scan_whose_picks_are_all_doubtful_looks_further_down(bolt, locator):
+    # development bracket pile-0002 of seeds 1100000: the six highest parts held no free one, and the pick was a
+    # bracket 2 % covered; the seventh was free. Here the higher of two bolts is taken for doubtful.
+    from poses import lying_pose
+
+    high = np.eye(4)
+    high[:3, 3] = (35.0, 40.0, SMALL_BIN.floor_z_mm - bolt.mesh.vertices[:, 2].min())   # standing on its tip...
+    low = lying_pose(bolt.mesh, 65.0, 60.0, yaw_deg=30.0, floor=SMALL_BIN.floor_z_mm)  # ...above one lying
+    scene = scan_pile(bolt, np.stack([high, low]), SceneConfig(bin=SMALL_BIN), rng=6)
+
+    class HigherDoubtful(Locator):
+        def doubtful(self, pick):
+            return pick.pose[0, 3] < 50.0 or super().doubtful(pick)
+
+    config = replace(locator.config, max_candidates=1, doubt_candidates=1)
+    result = HigherDoubtful(locator.database, config).locate(scene.scan)
+    assert len(result.candidates) == 2
+    assert np.linalg.norm(result.picks[0].pose[:3, 3] - low[:3, 3]) < 0.5
+    alone = HigherDoubtful(locator.database, replace(config, doubt_candidates=0)).locate(scene.scan)
+    assert len(alone.candidates) == 1 and alone.picks[0].pose[0, 3] < 50.0    # without: the doubtful one

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from scanner.spikes import (SpikeConfig, continuous_components, find_small_blobs, find_spikes,
-                            lower_virtual_plane, remove_spikes)
+                            lower_virtual_plane, remove_spikes, spikes_at_top)
 
 
 def heap(rng, shape=(120, 120)):
@@ -113,3 +113,32 @@ def test_lower_virtual_plane_equals_the_sorted_walk_on_random_maps():
         else:
             expected = values[0] - (np.floor((values[0] - values[n]) / step) + 1) * step
         assert lower_virtual_plane(heights, n, step) == expected
+
+
+def test_a_spike_below_the_top_is_found_at_the_top_of_what_is_left(rng):
+    heights = heap(rng)
+    low = (slice(10, 16), slice(100, 106))          # 36 px, 12 mm above the floor: below the mound's top
+    heights[low] = 22.0 + rng.normal(0, 0.3, (6, 6))
+    assert not remove_spikes(heights).spikes[low].any()      # the scan's top is the mound's
+    labels = continuous_components(heights, SpikeConfig().min_jump_mm)
+    left = heights.copy()
+    left[np.hypot(*(np.indices(heights.shape) - 60)) < 30] = np.nan   # the mound set aside, its foot left
+    spikes, top = spikes_at_top(left, labels, SpikeConfig())
+    expected = np.zeros(heights.shape, bool)
+    expected[low] = True
+    np.testing.assert_array_equal(spikes, expected)
+    assert top < 22.0
+
+
+def test_what_a_part_set_aside_leaves_of_a_surface_is_no_spike(rng):
+    heights = heap(rng)
+    heights[90:110, 5:25] = 18.0 + rng.normal(0, 0.02, (20, 20))   # a block, 400 px, its sides a jump
+    labels = continuous_components(heights, SpikeConfig().min_jump_mm)
+    left = heights.copy()
+    left[np.hypot(*(np.indices(heights.shape) - 60)) < 45] = np.nan   # the mound set aside...
+    left[90:110, 5:25] = np.nan
+    left[105:110, 20:25] = heights[105:110, 20:25]                     # ...and all but 25 px of the block
+    spikes, top = spikes_at_top(left, labels, SpikeConfig())
+    assert not spikes.any() and top < 18.0          # a patch of the whole scan, 400 px: no spike
+    cut_off, _ = spikes_at_top(left, continuous_components(left, SpikeConfig().min_jump_mm), SpikeConfig())
+    assert cut_off[105:110, 20:25].all()            # (judged by what is left, it would be one)
