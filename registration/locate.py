@@ -60,7 +60,8 @@ class LocateConfig:
         ...and this many more where every pick so far is doubtful (`Locator.doubtful`):
         a free part further down is the safer pick (development bracket pile-0002 of seeds
         1100000: the six highest parts held no free one, the pick was a bracket 2 % covered;
-        the seventh was free, and picked at 1.00).
+        the seventh was free, and picked at 1.00). Each costs a candidate's search: in four
+        of that seed's ten crowded bracket scans, four more cost 0.5-6.5 s and changed no pick.
     retry_refine_count : int
         A candidate's next grouping (`Candidate.groupings`), tried because the one before
         failed, has this many templates re-scored at full resolution
@@ -121,7 +122,7 @@ class LocateConfig:
     refine: RefineConfig
     verify: VerifyConfig
     max_candidates: int = 6
-    doubt_candidates: int = 4
+    doubt_candidates: int = 2
     retry_refine_count: int = 64
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
@@ -213,7 +214,8 @@ class ScanState:
         rim found below the top of the parts (`Locator.look_for_rim`).
     patches : (labels, n) or None
         The surface patches of `heights` (`scanner.spikes.continuous_components`), by which
-        spikes are told at each part's top (`Locator.remove_spikes_at_top`).
+        spikes are told at each part's top (`Locator.remove_spikes_at_top`); made when first
+        needed.
     """
 
     heights: np.ndarray
@@ -343,7 +345,8 @@ class Locator:
         result.camera = state.camera
         while len(result.candidates) < self.candidate_budget(result):
             with timer("segment"):
-                self.remove_spikes_at_top(state)
+                if result.candidates:  # (`prepare` removed those above the scan's top)
+                    self.remove_spikes_at_top(state)
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
                                             state.unsegmented(), self.config.spikes.max_spike_px,
                                             centred={c.peak for c in result.candidates})
@@ -413,8 +416,7 @@ class Locator:
             below = remove_spikes(rest, calibration.z_scale_mm, spikes)
             heights = np.where(below.spikes | below.blobs, np.nan, heights)
         camera = self.config.camera or estimate_camera(heights, calibration)
-        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None,
-                         patches=continuous_components(heights, spikes.min_jump_mm))
+        return ScanState(heights, calibration, scan.source, camera, exclude, self.floor(heights), box is not None)
 
     def remove_spikes_at_top(self, state: ScanState) -> None:
         """Remove the spikes above the true top of what is left to segment, as `prepare` did above the scan's.
@@ -426,11 +428,11 @@ class Locator:
         a 33 px blob 22 mm above the floor was segmented with the whole floor around it,
         9 838 px, and searched for a second, one of the six candidates a scan looks at).
         """
-        if state.patches is None:
-            return
         usable = np.where(state.unsegmented(), np.nan, state.heights)
         if np.isfinite(usable).sum() <= self.config.spikes.max_spike_px:
             return
+        if state.patches is None:
+            state.patches = continuous_components(state.heights, self.config.spikes.min_jump_mm)
         spikes, _ = spikes_at_top(usable, state.patches, self.config.spikes, state.calibration.z_scale_mm)
         if spikes.any():
             state.heights = np.where(spikes, np.nan, state.heights)

@@ -624,7 +624,10 @@ def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_acc
                    "bracket's standing leg, 116 px) the legs of its neighbours within join_distance, into a grouping "
                    "larger than any view of the part (4 422 px, max_area_px 2 517); refused, all of it is set aside, "
                    "and with it two free brackets that touch at one height and share one fine label (development "
-                   "bracket pile-0009 of seeds 700000: no pick, 2026-12-21)")
+                   "bracket pile-0009 of seeds 700000: no pick, 2026-12-21). Joining the nearest labels first while the "
+                   "grouping, its outline reclaimed, stays within max_area_px fixed it and made two development bracket "
+                   "scans of seeds 1100000 worse (rim-0001: a covered bracket picked; crowded-0001: no pick), where the "
+                   "oversized grouping's search had reached the free part, 2026-12-24")
 def test_the_topmost_grouping_of_touching_brackets_is_no_larger_than_a_bracket():
     from registration.segment import segment_topmost
 
