@@ -681,6 +681,30 @@ def test_a_window_centred_on_edges_again_is_centred_on_a_surface_and_reaches_the
     assert match.instance in free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
+@pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() takes for its master the highest "
+                   "label anywhere in the window: two channels open side up (the last of a sequence), the edges ate the "
+                   "walls' tops of the one at the window's top to fragments, and the master was the longest wall top of "
+                   "the other channel across the window, 40 mm away; no pose of it was accepted, no pick (channel "
+                   "seq00-0006 of seeds 1200000 at build-db's defaults). The master taken among the labels within "
+                   "join_distance of the peak fixed it and made development bracket rim-0007 of seeds 1100000 worse "
+                   "(a covered bracket picked): there the peaks are the rim's top, itself a row of fragments, and the "
+                   "labels beside the wall are not the part to take, 2026-12-24")
+def test_the_segment_of_a_window_is_of_the_part_at_its_top_not_of_another_across_the_window():
+    # channel seq00-0006 of seeds 1200000, simulated here as the benchmark does
+    from benchmarks.parts import part_seed
+    from registration.segment import segment_topmost
+
+    channel = zoo_part("channel")
+    scene = benchmark_sequence_scene(channel, part_seed(1200000, "channel", "sequence"), 6)
+    locator = coarse_locator(channel, 60.0)
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
+                                locator.config.spikes.max_spike_px)
+    ids = np.where(scene.virtual.measured, scene.virtual.hit_id, -1)
+    at_top = ids[candidate.peak]
+    assert at_top >= 0 and (ids[candidate.mask] == at_top).mean() > 0.9
+
+
 @pytest.mark.xfail(strict=True, reason="BUG: registration/refine.py leaves a channel lying on its back, its flat web "
                    "telling ICP nothing along the floor, where align_outline puts it: 1.3-1.4 mm along its length, one "
                    "end in a neighbour's shadow and the other beside missing data (the scan agrees with it at 0.96-0.97, "
