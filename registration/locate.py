@@ -107,6 +107,13 @@ class LocateConfig:
     ambiguity_mm : float
         A turnover the scan does not tell from the pick makes it ambiguous where some vertex
         lies farther than this from where the pick puts it.
+    shadow_weight : float
+        Of two doubtful picks, the one less covered comes first, a shadowed pixel counting
+        for this much of a covered one (`Locator.rank`): a free bolt 4.5 % shadowed by the
+        wall must come after one 1.9 % covered (development seeds 50000: below 0.42); a
+        channel 21 % shadowed and 0.3 % covered, 30 % covered in truth, after a free one
+        1.8 % shadowed and 1.2 % covered (development standing-0003 of seeds 1200000: above
+        0.05).
     gripper : registration.grasp.Gripper or None
         With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
     pick_points : tuple of registration.grasp.PickPoint or None
@@ -136,6 +143,7 @@ class LocateConfig:
     decisive_mm2: float = 2.5
     decisive_share: float = 0.5
     ambiguity_mm: float = 1.0
+    shadow_weight: float = 0.2
     gripper: "Gripper | None" = None
     pick_points: "tuple[PickPoint, ...] | None" = None
     grasp: "GraspConfig | None" = None
@@ -640,7 +648,8 @@ class Locator:
     def rank(self, pick: PoseEstimate) -> tuple[bool, bool, float]:
         """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
         doubtful, one whose pose the scan shows comes before an `ambiguous` one, and then the one the scan shows
-        covered over less of its footprint.
+        covered over less of its footprint, a shadowed pixel counting for `LocateConfig.shadow_weight` of a
+        covered one.
 
         A pose that may be the other of two is wrong half the time, a part perhaps covered
         by a few percent of its footprint is mostly free (development seeds 140000 and
@@ -649,10 +658,12 @@ class Locator:
         wall is shadowed over a few percent with nothing on it, and top down, the first of
         the doubtful picks was a bolt something lay on in four of the bolt's 240 piles
         (development seeds 50000: rim-0009 covered 1.9 % against a free bolt's 0.0 %, 4.5 %
-        shadowed).
+        shadowed). But a fifth of a footprint in shadow is likelier covered than a few percent
+        seen (development channel standing-0003 of seeds 1200000: 0.3 % covered, 21 % shadowed,
+        30 % covered in truth, was picked before a free channel 1.2 % covered, 1.8 % shadowed).
         """
         doubtful = self.doubtful(pick)
-        return doubtful, pick.ambiguous, pick.covered if doubtful else 0.0
+        return doubtful, pick.ambiguous, pick.covered + self.config.shadow_weight * pick.shadowed if doubtful else 0.0
 
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
