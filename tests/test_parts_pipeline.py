@@ -492,13 +492,16 @@ def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguo
 
 def test_of_doubtful_picks_the_one_seen_covered_less_comes_first_however_shadowed(channel_locator):
     # covered is seen, shadowed only possible: the first doubtful pick found, 1.9 % covered, came before a free part
-    # 0.0 % covered and 4.5 % in the wall's shadow (the bolt's rim-0009 of seeds 50000); ties stay top down
+    # 0.0 % covered and 4.5 % in the wall's shadow (the bolt's rim-0009 of seeds 50000); ties stay top down, and
+    # of two parts equally covered the one less shadowed comes first (`LocateConfig.shadow_weight`)
     _, locator = channel_locator
     covered = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.95, 0, covered=0.019, shadowed=0.006)
     shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 1, covered=0.0, shadowed=0.045)
-    also_shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 2, covered=0.0, shadowed=0.02)
-    assert all(locator.doubtful(p) for p in (covered, shadowed, also_shadowed))
-    assert sorted([covered, shadowed, also_shadowed], key=locator.rank) == [shadowed, also_shadowed, covered]
+    also_shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 2, covered=0.0, shadowed=0.045)
+    less_shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 3, covered=0.0, shadowed=0.02)
+    assert all(locator.doubtful(p) for p in (covered, shadowed, also_shadowed, less_shadowed))
+    order = sorted([covered, shadowed, also_shadowed, less_shadowed], key=locator.rank)
+    assert [p.template for p in order] == [3, 1, 2, 0]
 
 
 def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
