@@ -253,17 +253,3 @@ def test_a_scan_whose_picks_are_all_doubtful_looks_further_down(bolt, locator):
     alone = HigherDoubtful(locator.database, replace(config, doubt_candidates=0)).locate(scene.scan)
     assert len(alone.candidates) == 1 and alone.picks[0].pose[0, 3] < 50.0    # without: the doubtful one
 
-
-def test_of_doubtful_picks_one_a_fifth_in_shadow_comes_after_one_a_little_covered(locator, outcomes):
-    # development channel standing-0003 of seeds 1200000: a channel 0.3 % covered and 21 % shadowed (30 % covered in
-    # truth) was picked before a free one 1.2 % covered and 1.8 % shadowed, covered alone deciding
-    pick = outcomes[0][2].picks[0]
-
-    def doubtful(covered, shadowed):
-        return replace(pick, covered=covered, shadowed=shadowed, overhung=0.0, ambiguous=False)
-
-    in_shadow, little_covered = doubtful(0.003, 0.214), doubtful(0.012, 0.018)
-    assert sorted([in_shadow, little_covered], key=locator.rank)[0] is little_covered
-    # ...and a free bolt shadowed by the wall still comes before one seen covered (rim-0009 of seeds 50000)
-    by_the_wall, under_a_head = doubtful(0.0, 0.045), doubtful(0.019, 0.0)
-    assert sorted([under_a_head, by_the_wall], key=locator.rank)[0] is by_the_wall

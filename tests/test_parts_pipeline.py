@@ -504,6 +504,16 @@ def test_of_doubtful_picks_the_one_seen_covered_less_comes_first_however_shadowe
     assert [p.template for p in order] == [3, 1, 2, 0]
 
 
+def test_of_doubtful_picks_one_a_fifth_in_shadow_comes_after_one_a_little_covered(channel_locator):
+    # development channel standing-0003 of seeds 1200000: a channel 0.3 % covered and 21 % shadowed (30 % covered in
+    # truth) was picked before a free one 1.2 % covered and 1.8 % shadowed, covered alone deciding
+    _, locator = channel_locator
+    in_shadow = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.81, 0, covered=0.003, shadowed=0.214)
+    little_covered = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.94, 1, covered=0.012, shadowed=0.018)
+    assert all(locator.doubtful(p) for p in (in_shadow, little_covered))
+    assert [p.template for p in sorted([in_shadow, little_covered], key=locator.rank)] == [1, 0]
+
+
 def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
     # a bolt lying 8 mm above a 12 mm rim: the top-down search finds no rim; once a part fails, the rim is found
     # layer by layer and no part is segmented on it (plate rim-0002 of seeds 160000: five of six candidates were
