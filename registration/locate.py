@@ -521,7 +521,7 @@ class Locator:
         with timer("icp"):
             found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
         tried = {h.template for h in hypotheses}
-        unexplained = found[1] and not self.symmetry.continuous and found[2] < self.config.verify.min_confidence
+        unexplained = found[1] and not self.explains(found[2])
         if (wider and not found[1]) or unexplained:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
@@ -589,11 +589,23 @@ class Locator:
             key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
-            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
-                break  # the scan agrees with it so well that no other hypothesis can do better
+            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence and self.explains(key[1]):
+                break  # the scan agrees with it so well, and it explains the grouping, that none can do better
         if best_key is None:
             return None, False, -np.inf
         return best, bool(best_key[0]), best_key[1]
+
+    def explains(self, score: float) -> bool:
+        """Whether a pose whose `explanation_score` is `score` explains its grouping as the depth check asks of its
+        own footprint (`VerifyConfig.min_confidence`). A part sampled as round always does: its segment often
+        holds a neighbour's pixels, and its views differ only in where its axis points (`search`).
+
+        A pose the scan agrees with surely may still explain little of its grouping: a U-channel on its side, its
+        outer wall laid on the web of one lying open and the rest of it sunk under the web where the scan cannot
+        refute it, agreed at 1.00 with half the grouping (the two walls) unexplained; ending the hypotheses there
+        left the right pose, next in line, unrefined (channel crowded-0001 of seeds 1200000: 24 mm off).
+        """
+        return self.symmetry.continuous or score >= self.config.verify.min_confidence
 
     def refine(self, state: ScanState, points: np.ndarray, rough_pose: np.ndarray):
         """ICP from the rough pose, with the turn about the axis the sampling skipped, and the outline.

@@ -18,7 +18,7 @@ from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.pile import Bin
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
-from scanner.zoo import zoo_part
+from scanner.zoo import ChannelSize, zoo_part
 
 from poses import lying_flat, resting_on
 
@@ -326,6 +326,40 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     assert accepted and score < located.config.verify.min_confidence       # the scan does not refute it
     found, accepted, _ = located.search(state, candidate, whole, StageTimer())
     assert accepted and mssd(found.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_sure_pose_that_explains_little_of_its_grouping_does_not_end_the_hypotheses(channel_database_10deg):
+    # development channel crowded-0001 of seeds 1200000, simulated here as the benchmark does: a free channel on
+    # its back at the top of a crowded pile. NCC's first hypothesis was a channel on its side, its outer wall laid
+    # on the web and the rest sunk under it where the scan cannot refute it: agreed at 1.00, it ended the
+    # hypotheses, and the right pose, next in line, was never refined (24 mm off, picked). A sure pose ends them
+    # only where it explains its grouping as well.
+    from registration.rough import Hypothesis
+    from registration.segment import Candidate
+
+    channel, database = channel_database_10deg
+    scene = benchmark_scene(channel, "crowded", 1222001)
+    truth = np.asarray(next(r["pose"] for r in scene.truth["instances"] if r["id"] == 13))   # free, on its back
+    low, high = channel.mesh.bounds
+    side = np.eye(4)     # in the truth's frame: on its side, its outer wall's face on the web's inner face
+    side[:3, :3] = Rotation.from_euler("x", 90.0, degrees=True).as_matrix()
+    side[:3, 3] = (0.0, (low[2] + high[2]) / 2, low[2] + ChannelSize().wall_mm - high[1])
+    near = np.eye(4)     # the right pose, off by what ICP brings in
+    near[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
+    near[:3, 3] = (0.4, -0.3, 0.0)
+    hypotheses = [Hypothesis(-1, 0.5, truth @ side, (0.0, 0.0)), Hypothesis(-2, 0.4, truth @ near, (0.0, 0.0))]
+
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    whole = locator.verdict(state, truth).agree                             # the web and both walls
+    candidate = Candidate(whole, 1, float(np.nanmax(state.heights[whole])), (slice(None), slice(None)))
+    alone, accepted, score = locator.refine_and_verify(state, candidate, hypotheses[:1], whole)
+    assert accepted and alone.confidence >= locator.config.verify.sure_confidence   # the scan does not refute it...
+    assert mssd(alone.pose, truth, channel.mesh.vertices, channel.symmetry) > 20.0
+    assert score < locator.config.verify.min_confidence                     # ...but it leaves the walls unexplained
+    found, accepted, score = locator.refine_and_verify(state, candidate, hypotheses, whole)
+    assert accepted and score >= locator.config.verify.min_confidence
+    assert mssd(found.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
 
 def test_the_turnovers_of_a_turnover_hold_the_pose_it_came_from(channel_locator):
