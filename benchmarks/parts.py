@@ -16,7 +16,7 @@ bundled bolt, as in `benchmarks/accuracy.py`, its origin within 0.5 mm and its a
 within 2 deg. It is confidently wrong when it is returned but not within ADD-S 10 % of
 the diameter of a part that can be picked (nothing on it, or the topmost). In a
 sequence, every scan that still holds a free part should get a pick.
-Writes benchmarks/results/parts.md.
+Writes benchmarks/results/parts.md. Read a miss with `benchmarks/explain.py PART SET INDEX --seed SEED`.
 """
 
 from __future__ import annotations

@@ -173,6 +173,34 @@ class LocateConfig:
         return replace(config, **overrides)
 
 
+@dataclass(frozen=True)
+class Search:
+    """One grouping of a candidate searched (`Locator.search`): what a user reads to see why a scan got its picks.
+
+    Attributes
+    ----------
+    candidate : int
+        Index of the candidate in `LocateResult.candidates`.
+    grouping : str
+        Which of its groupings (`Candidate.name_of`).
+    pixels : int
+        Its size.
+    estimate : PoseEstimate or None
+        The best pose found from it (None: no hypothesis had points to refine).
+    accepted : bool
+        Whether the depth check accepted that pose.
+    score : float
+        Its `explanation_score`.
+    """
+
+    candidate: int
+    grouping: str
+    pixels: int
+    estimate: PoseEstimate | None
+    accepted: bool
+    score: float
+
+
 @dataclass
 class LocateResult:
     """Picks of one scan, with what it took.
@@ -189,6 +217,8 @@ class LocateResult:
         Best hypotheses of candidates that failed the depth check.
     camera : Camera or None
         The triangulation geometry used for the depth check.
+    searches : list of Search
+        Every grouping searched, in order, with what its search found.
     """
 
     picks: list[PoseEstimate] = field(default_factory=list)
@@ -196,6 +226,7 @@ class LocateResult:
     candidates: list[Candidate] = field(default_factory=list)
     rejected: list[PoseEstimate] = field(default_factory=list)
     camera: Camera | None = None
+    searches: list[Search] = field(default_factory=list)
 
 
 @dataclass
@@ -368,6 +399,8 @@ class Locator:
                 guessed = candidate.guessed(grouping)
                 found, found_accepted, found_score = self.search(state, candidate, grouping, timer, wider=bool(retry),
                                                                  sure=guessed)
+                result.searches.append(Search(len(result.candidates) - 1, candidate.name_of(grouping),
+                                              int(grouping.sum()), found, found_accepted, found_score))
                 # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, a guessed
                 # grouping's only where nothing else does
                 if found is not None and (found_accepted or estimate is None

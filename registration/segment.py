@@ -174,6 +174,13 @@ class Candidate:
         yield from (g for g in (self.mask, self.alternative, self.regrouped) if g is not None)
         yield from self.pieces
 
+    def name_of(self, grouping: np.ndarray) -> str:
+        """Which of the `groupings` `grouping` is: "mask", "alternative", "regrouped" or "piece K"."""
+        for name in ("mask", "alternative", "regrouped"):
+            if grouping is getattr(self, name):
+                return name
+        return next((f"piece {k}" for k, piece in enumerate(self.pieces) if piece is grouping), "other")
+
     def guessed(self, grouping: np.ndarray) -> bool:
         """Whether `grouping` is a guess at the part's extent that neither algorithm made (`regrouped`, a piece):
         a pose found from it is taken only where the scan agrees with it surely. A piece may be part of a part

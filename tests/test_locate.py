@@ -159,6 +159,22 @@ def test_locate_keeps_its_promises_on_a_pile(outcomes):
                            "quaternion_wxyz", "kuka_abc_deg"}
 
 
+def test_every_grouping_searched_is_recorded_with_what_its_search_found(outcomes):
+    # what benchmarks/explain.py prints: each candidate's groupings in the order tried, up to the accepted one
+    for name, scene, result, match in outcomes:
+        assert [s.candidate for s in result.searches] == sorted(s.candidate for s in result.searches)
+        assert {s.candidate for s in result.searches} == set(range(len(result.candidates)))
+        for k, candidate in enumerate(result.candidates):
+            searches = [s for s in result.searches if s.candidate == k]
+            names = [candidate.name_of(g) for g in candidate.groupings][:len(searches)]
+            assert [s.grouping for s in searches] == names and names[0] == "mask"
+            assert searches[0].pixels == candidate.area_px
+            assert not any(s.accepted for s in searches[:-1])        # the next grouping only if the one before fails
+        accepted = [s.estimate for s in result.searches if s.accepted]
+        assert all(any(p is e for e in accepted) for p in result.picks)   # the bolt: no turnover replaces a pick
+        assert len(accepted) >= len(result.picks)                         # (picks beyond max_picks dropped)
+
+
 def test_config_changes_reach_the_stages(database, bolt):
     config = replace(Locator(database).config, max_picks=3, max_candidates=6)
     scene = next(simulate_piles(1, seed=7, config=SceneConfig(parts=12, bin=SMALL_BIN), part=bolt))
