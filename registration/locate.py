@@ -539,7 +539,11 @@ class Locator:
         wider took a third more time and changed no first pick of the bolt's 240 piles or
         of the round zoo parts' reports. Sure poses are searched so too: where only poses
         not sure were, a channel at 90 deg accepted at 1.00 was left so (development
-        rim-0008 of seeds 160000).
+        rim-0008 of seeds 160000). The wider search takes up the first search's hypotheses
+        after a sure pose too, which the first never refined: a channel on its side, its wall
+        laid on the web of one on its back and the rest sunk under it where the scan cannot
+        refute it, agreed at 1.00, and the right pose, next in line, was left out of both
+        (development channel crowded-0001 of seeds 1200000: 24 mm off, picked).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
@@ -551,9 +555,9 @@ class Locator:
         with timer("ncc"):
             ranking = self.ranking(state, grouping) if exhaustive else None
             hypotheses = self.rough(state, grouping, ranking=ranking)
+        tried = set()
         with timer("icp"):
-            found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping), sure)
-        tried = {h.template for h in hypotheses}
+            found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping, tried), sure)
         unexplained = found[1] and not self.explains(found[2])
         if (wider and not found[1]) or unexplained:
             with timer("ncc"):
@@ -601,11 +605,14 @@ class Locator:
         return config
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
-                          grouping: np.ndarray | None = None) -> tuple[PoseEstimate | None, bool, float]:
+                          grouping: np.ndarray | None = None,
+                          tried: set | None = None) -> tuple[PoseEstimate | None, bool, float]:
         """Refine the hypotheses and keep the one the scan agrees with best.
 
         Best is accepted first, then the highest `explanation_score`, then the least ICP
-        residual. Returns the best estimate, whether it is accepted, and its score.
+        residual. A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
+        the hypotheses. Returns the best estimate, whether it is accepted, and its score;
+        the templates refined are added to `tried`, if given.
         """
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
         best, best_key = None, None
@@ -614,6 +621,8 @@ class Locator:
             if len(points) < MIN_SOURCE_POINTS:
                 continue
             refined = self.refine(state, points, hypothesis.pose)
+            if tried is not None:
+                tried.add(hypothesis.template)
             verdict = self.verdict(state, refined.pose)
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
@@ -622,22 +631,17 @@ class Locator:
             key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
-            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence and self.explains(key[1]):
-                break  # the scan agrees with it so well, and it explains the grouping, that none can do better
+            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
+                break  # the scan agrees with it so well that no other hypothesis can do better
         if best_key is None:
             return None, False, -np.inf
         return best, bool(best_key[0]), best_key[1]
 
     def explains(self, score: float) -> bool:
         """Whether a pose whose `explanation_score` is `score` explains its grouping as the depth check asks of its
-        own footprint (`VerifyConfig.min_confidence`). A part sampled as round always does: its segment often
-        holds a neighbour's pixels, and its views differ only in where its axis points (`search`).
-
-        A pose the scan agrees with surely may still explain little of its grouping: a U-channel on its side, its
-        outer wall laid on the web of one lying open and the rest of it sunk under the web where the scan cannot
-        refute it, agreed at 1.00 with half the grouping (the two walls) unexplained; ending the hypotheses there
-        left the right pose, next in line, unrefined (channel crowded-0001 of seeds 1200000: 24 mm off).
-        """
+        own footprint (`VerifyConfig.min_confidence`); one that does not is searched wider (`search`). A part
+        sampled as round always does: its segment often holds a neighbour's pixels, and its views differ only in
+        where its axis points."""
         return self.symmetry.continuous or score >= self.config.verify.min_confidence
 
     def refine(self, state: ScanState, points: np.ndarray, rough_pose: np.ndarray):

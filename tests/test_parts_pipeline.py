@@ -328,12 +328,13 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     assert accepted and mssd(found.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
 
-def test_a_sure_pose_that_explains_little_of_its_grouping_does_not_end_the_hypotheses(channel_database_10deg):
+def test_the_hypotheses_a_sure_pose_that_explains_little_ended_are_searched_wider(channel_database_10deg):
     # development channel crowded-0001 of seeds 1200000, simulated here as the benchmark does: a free channel on
     # its back at the top of a crowded pile. NCC's first hypothesis was a channel on its side, its outer wall laid
     # on the web and the rest sunk under it where the scan cannot refute it: agreed at 1.00, it ended the
-    # hypotheses, and the right pose, next in line, was never refined (24 mm off, picked). A sure pose ends them
-    # only where it explains its grouping as well.
+    # hypotheses, and the right pose, next in line, was never refined, in the first search nor in the wider one
+    # (24 mm off, picked).
+    from registration.locate import StageTimer
     from registration.rough import Hypothesis
     from registration.segment import Candidate
 
@@ -349,15 +350,19 @@ def test_a_sure_pose_that_explains_little_of_its_grouping_does_not_end_the_hypot
     near[:3, 3] = (0.4, -0.3, 0.0)
     hypotheses = [Hypothesis(-1, 0.5, truth @ side, (0.0, 0.0)), Hypothesis(-2, 0.4, truth @ near, (0.0, 0.0))]
 
-    locator = Locator(database)
+    class SideFirst(Locator):
+        def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None):
+            return hypotheses
+
+    locator = SideFirst(database)
     state = locator.prepare(scene.scan)
     whole = locator.verdict(state, truth).agree                             # the web and both walls
     candidate = Candidate(whole, 1, float(np.nanmax(state.heights[whole])), (slice(None), slice(None)))
-    alone, accepted, score = locator.refine_and_verify(state, candidate, hypotheses[:1], whole)
-    assert accepted and alone.confidence >= locator.config.verify.sure_confidence   # the scan does not refute it...
-    assert mssd(alone.pose, truth, channel.mesh.vertices, channel.symmetry) > 20.0
+    first, accepted, score = locator.refine_and_verify(state, candidate, hypotheses, whole)
+    assert accepted and first.confidence >= locator.config.verify.sure_confidence  # the scan does not refute it...
+    assert mssd(first.pose, truth, channel.mesh.vertices, channel.symmetry) > 20.0
     assert score < locator.config.verify.min_confidence                     # ...but it leaves the walls unexplained
-    found, accepted, score = locator.refine_and_verify(state, candidate, hypotheses, whole)
+    found, accepted, score = locator.search(state, candidate, whole, StageTimer())
     assert accepted and score >= locator.config.verify.min_confidence
     assert mssd(found.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
@@ -706,6 +711,20 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
     match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, locator.database.mesh_vertices,
                        locator.database.mesh_symmetry)
     assert match.instance == free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
+
+
+def test_a_pose_of_what_lies_at_the_peak_where_neither_algorithm_made_a_part_is_taken_only_if_sure():
+    # development bracket crowded-0002 of seeds 1300000, simulated here as the benchmark does: every bracket of the
+    # crowded bin lies under another. Where the same peak had had four windows, neither algorithm made a part of
+    # it, and the label at the peak, one leg of a covered bracket, was handed on (algorithm 0): the pose fitted to
+    # it laid the other leg over a shadow, 32 mm off, and was picked at 0.87-0.89. Such a grouping is a guess, as
+    # a piece is: its pose is taken only where the scan agrees with it surely.
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 1302002)
+    assert not any(r["pickable"] for r in scene.truth["instances"])
+    result = coarse_locator(bracket, STEP_DEG["bracket"]).locate(scene.scan)
+    assert any(c.algorithm == 0 for c in result.candidates)
+    assert not result.picks
 
 
 def test_a_window_centred_on_edges_again_is_centred_on_a_surface_and_reaches_the_free_channel_beside_them():
