@@ -57,11 +57,15 @@ class LocateConfig:
     max_candidates : int
         Parts examined per scan, from the top down...
     doubt_candidates : int
-        ...and this many more where every pick so far is doubtful (`Locator.doubtful`):
-        a free part further down is the safer pick (development bracket pile-0002 of seeds
-        1100000: the six highest parts held no free one, the pick was a bracket 2 % covered;
-        the seventh was free, and picked at 1.00). Each costs a candidate's search: in four
-        of that seed's ten crowded bracket scans, four more cost 0.5-6.5 s and changed no pick.
+        ...and this many more where no pick so far is sure of being free: every pick is
+        doubtful (`Locator.doubtful`), or there is none. A free part further down is the
+        safer pick (development bracket pile-0002 of seeds 1100000: the six highest parts
+        held no free one, the pick was a bracket 2 % covered; the seventh was free, and
+        picked at 1.00), and better than none (development plate crowded-0006 of seeds
+        1300000: three of six candidates went to one peak, each segment another covered
+        plate's; the seventh was the free plate, picked at 1.00). Each costs a candidate's
+        search: in four of the ten crowded bracket scans of 1100000, four more cost
+        0.5-6.5 s and changed no pick.
     retry_refine_count : int
         A candidate's next grouping (`Candidate.groupings`), tried because the one before
         failed, has this many templates re-scored at full resolution
@@ -719,9 +723,9 @@ class Locator:
         return state.floor_mm is not None and candidate.top_mm < state.floor_mm + self.config.floor_clearance_mm
 
     def candidate_budget(self, result: LocateResult) -> int:
-        """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while its
-        picks are all doubtful."""
-        in_doubt = bool(result.picks) and all(self.doubtful(p) for p in result.picks)
+        """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while it has
+        no pick that is not doubtful."""
+        in_doubt = all(self.doubtful(p) for p in result.picks)
         return self.config.max_candidates + (self.config.doubt_candidates if in_doubt else 0)
 
     def doubtful(self, pick: PoseEstimate) -> bool:
