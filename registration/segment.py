@@ -182,17 +182,20 @@ class Candidate:
         return next((f"piece {k}" for k, piece in enumerate(self.pieces) if piece is grouping), "other")
 
     def guessed(self, grouping: np.ndarray) -> bool:
-        """Whether `grouping` is a guess at the part's extent that neither algorithm made (`regrouped`, a piece):
-        a pose found from it is taken only where the scan agrees with it surely. A piece may be part of a part
-        only, and a pose that fits it can be far off the part (development bracket pile-0002 of seeds 600000: a
-        piece of 1 095 of a bracket's 1 467 px fitted 46 mm off, accepted at 0.84)."""
-        return grouping is not self.mask and grouping is not self.alternative
+        """Whether `grouping` is a guess at the part's extent that neither algorithm made (`regrouped`, a piece,
+        or whatever lies at the peak where neither algorithm made a part: `algorithm` 0): a pose found from it is
+        taken only where the scan agrees with it surely. A piece may be part of a part only, and a pose that fits
+        it can be far off the part (development bracket pile-0002 of seeds 600000: a piece of 1 095 of a
+        bracket's 1 467 px fitted 46 mm off, accepted at 0.84); so can a pose of the label at the peak (bracket
+        crowded-0002 of seeds 1300000: one leg of a covered bracket fitted, the other laid over a shadow, 32 mm
+        off, accepted at 0.87)."""
+        return self.algorithm == 0 or (grouping is not self.mask and grouping is not self.alternative)
 
     def judged(self, grouping: np.ndarray) -> np.ndarray:
         """The pixels a pose found from `grouping` must explain: it, and the thin faces its edges ate
         (`regrouped`), which a bracket's leg turned down into the pile leaves unexplained where the scan shows
         it standing up; a piece (`pieces`) only itself, the rest of the grouping being another part."""
-        if self.regrouped is None or self.guessed(grouping):
+        if self.regrouped is None or (grouping is not self.mask and grouping is not self.alternative):
             return grouping
         return grouping | self.regrouped
 
