@@ -402,12 +402,12 @@ def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig
 
 
 def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibration: Calibration,
-                  config: SegmentConfig) -> list[int]:
+                  config: SegmentConfig, near: np.ndarray | None = None) -> list[int]:
     """Labels that make up the topmost part when edges split it (thesis §3.4, second algorithm).
 
     Labels smaller than a fragment, or larger than a whole part, are dropped; the master label is the one with the
-    highest mean height; labels whose mean height above the cut is under
-    `master_fraction` of the master's are dropped; the rest join the master if their
+    highest mean height (of those with a pixel in `near`, if given: none there, no part); labels whose mean height
+    above the cut is under `master_fraction` of the master's are dropped; the rest join the master if their
     centres (middle of their bounding box, as in the thesis) lie closer to the
     master's than `join_distance_mm`.
     """
@@ -419,7 +419,10 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     if not regions:
         return []
     means = {label: float(np.nanmean(all_regions.values(heights, label))) - cut_mm for label in regions}
-    master = max(regions, key=lambda label: means[label])
+    masters = regions if near is None else [label for label in np.unique(labels[near]) if label in means]
+    if not masters:
+        return []
+    master = max(masters, key=lambda label: means[label])
     pitch = np.array([calibration.y_pitch_mm, calibration.x_pitch_mm])
 
     def centre_mm(label: int) -> np.ndarray:
@@ -613,12 +616,14 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         # an edge or a fragment whose window gave a candidate already: centre on a surface
         peak = surface_peak(usable, keep, config)
         window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
+    # a peak whose window gave a candidate already, of another part across the window: its own part now, or none
+    near = _around(peak, window, local.shape) if peak in centred else None
     cut = top - config.cut_depth_mm
 
     one = algorithm_one(labels, local, config)
     fine_all = fine.copy()
     fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
-    used = algorithm_two(fine, local, cut, calibration, config)
+    used = algorithm_two(fine, local, cut, calibration, config, near)
     joined = in_labels(fine, used) if used else None
     if one is not None:
         chosen, algorithm = labels == one, 1
@@ -661,6 +666,14 @@ def surface_labels(labels: np.ndarray, fine: np.ndarray, config: SegmentConfig) 
     coarse_area, fine_area = np.bincount(labels.ravel()), np.bincount(fine.ravel())
     coarse_area[0] = fine_area[0] = 0  # edges belong to no label
     return (coarse_area[labels] >= config.min_area_px) | (fine_area[fine] >= config.fragment_area_px)
+
+
+def _around(peak: tuple[int, int], window: tuple[slice, slice], shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) bool in the window: the pixels within `RECLAIM_PX` of `peak`."""
+    r, c = peak[0] - window[0].start, peak[1] - window[1].start
+    around = np.zeros(shape, bool)
+    around[max(0, r - RECLAIM_PX):r + RECLAIM_PX + 1, max(0, c - RECLAIM_PX):c + RECLAIM_PX + 1] = True
+    return around
 
 
 def _on_surface(peak: tuple[int, int], window: tuple[slice, slice], local: np.ndarray, labels: np.ndarray,

@@ -713,6 +713,29 @@ def test_a_free_bracket_touching_another_at_one_height_is_found_from_its_piece_o
     assert match.instance == free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
+@pytest.mark.parametrize("name, seed", [("plate", 1312006), ("bracket", 1302002)])
+def test_a_window_at_a_peak_that_had_one_already_is_of_the_part_at_the_peak(name, seed):
+    # development plate crowded-0006 and bracket crowded-0002 of seeds 1300000, simulated here as the benchmark
+    # does: a peak's window gave a candidate of another part across the window (algorithm 2's master), the peak
+    # stayed, and its next windows gave the next parts across it, three to five candidates at one peak; the plate
+    # scan's free plate was never reached (no pick). A window at a peak that had one is of the part at the peak.
+    # (On the suite's coarse database the plate scan's windows differ, and hold this without the fix too.)
+    part = zoo_part(name)
+    scene = benchmark_scene(part, "crowded", seed)
+    result = coarse_locator(part, STEP_DEG[name]).locate(scene.scan)
+    ids = np.where(scene.virtual.measured, scene.virtual.hit_id, -1)
+    peaks = [c.peak for c in result.candidates]
+    again = [c for k, c in enumerate(result.candidates) if c.peak in peaks[:k]]
+    assert again and len(set(peaks)) >= len(peaks) - 2
+    for candidate in again:
+        assert (ids[candidate.mask] == ids[candidate.peak]).mean() > 0.8
+    if name == "plate":
+        free = [r["id"] for r in scene.truth["instances"] if r["pickable"]]
+        match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth,
+                           part.mesh.vertices, part.symmetry)
+        assert match.instance in free and match.errors["mssd_mm"] < COARSE_MSSD_MM["plate"]
+
+
 def test_a_pose_of_what_lies_at_the_peak_where_neither_algorithm_made_a_part_is_taken_only_if_sure():
     # development bracket crowded-0002 of seeds 1300000, simulated here as the benchmark does: every bracket of the
     # crowded bin lies under another. Where the same peak had had four windows, neither algorithm made a part of
