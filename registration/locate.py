@@ -547,7 +547,10 @@ class Locator:
         after a sure pose too, which the first never refined: a channel on its side, its wall
         laid on the web of one on its back and the rest sunk under it where the scan cannot
         refute it, agreed at 1.00, and the right pose, next in line, was left out of both
-        (development channel crowded-0001 of seeds 1200000: 24 mm off, picked).
+        (development channel crowded-0001 of seeds 1200000: 24 mm off, picked). Searching
+        for a pose that explains more, a sure one that does not ends nothing: the second
+        of two such channels on their sides came first in the wider search and ended it
+        short of the right pose (development channel standing-0008 of seeds 1300000).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
@@ -567,7 +570,8 @@ class Locator:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
             with timer("icp"):
-                other = self.surely(self.refine_and_verify(state, candidate, more, grouping), sure or not found[1])
+                other = self.surely(self.refine_and_verify(state, candidate, more, grouping,
+                                                           until_explained=unexplained), sure or not found[1])
             if other[1] and (not found[1] or self.shows_rather(state, found[0], other[0])):
                 return other
         if self.index.tree is None or (found[1] and found[0].confidence >= self.config.verify.sure_confidence):
@@ -609,14 +613,17 @@ class Locator:
         return config
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
-                          grouping: np.ndarray | None = None,
-                          tried: set | None = None) -> tuple[PoseEstimate | None, bool, float]:
+                          grouping: np.ndarray | None = None, tried: set | None = None,
+                          until_explained: bool = False) -> tuple[PoseEstimate | None, bool, float]:
         """Refine the hypotheses and keep the one the scan agrees with best.
 
         Best is accepted first, then the highest `explanation_score`, then the least ICP
         residual. A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
-        the hypotheses. Returns the best estimate, whether it is accepted, and its score;
-        the templates refined are added to `tried`, if given.
+        the hypotheses; with `until_explained`, only one that explains the grouping too
+        (`explains`: the search for a pose that explains more than one found already, which
+        a pose sure but explaining no more would end short of it). Returns the best
+        estimate, whether it is accepted, and its score; the templates refined are added to
+        `tried`, if given.
         """
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
         best, best_key = None, None
@@ -635,7 +642,8 @@ class Locator:
             key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
-            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence:
+            if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence \
+                    and (not until_explained or self.explains(key[1])):
                 break  # the scan agrees with it so well that no other hypothesis can do better
         if best_key is None:
             return None, False, -np.inf

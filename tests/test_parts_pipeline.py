@@ -333,7 +333,8 @@ def test_the_hypotheses_a_sure_pose_that_explains_little_ended_are_searched_wide
     # its back at the top of a crowded pile. NCC's first hypothesis was a channel on its side, its outer wall laid
     # on the web and the rest sunk under it where the scan cannot refute it: agreed at 1.00, it ended the
     # hypotheses, and the right pose, next in line, was never refined, in the first search nor in the wider one
-    # (24 mm off, picked).
+    # (24 mm off, picked). Nor may the wider search end at the other such pose, its opening the other way, sure as
+    # well and explaining no more (development channel standing-0008 of seeds 1300000).
     from registration.locate import StageTimer
     from registration.rough import Hypothesis
     from registration.segment import Candidate
@@ -348,7 +349,10 @@ def test_the_hypotheses_a_sure_pose_that_explains_little_ended_are_searched_wide
     near = np.eye(4)     # the right pose, off by what ICP brings in
     near[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
     near[:3, 3] = (0.4, -0.3, 0.0)
-    hypotheses = [Hypothesis(-1, 0.5, truth @ side, (0.0, 0.0)), Hypothesis(-2, 0.4, truth @ near, (0.0, 0.0))]
+    turned = np.diag([-1.0, -1.0, 1.0, 1.0])     # the same on its side, turned about the vertical
+    hypotheses = [Hypothesis(-1, 0.5, truth @ side, (0.0, 0.0)),
+                  Hypothesis(-3, 0.45, truth @ turned @ side, (0.0, 0.0)),
+                  Hypothesis(-2, 0.4, truth @ near, (0.0, 0.0))]
 
     class SideFirst(Locator):
         def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None):
@@ -358,10 +362,11 @@ def test_the_hypotheses_a_sure_pose_that_explains_little_ended_are_searched_wide
     state = locator.prepare(scene.scan)
     whole = locator.verdict(state, truth).agree                             # the web and both walls
     candidate = Candidate(whole, 1, float(np.nanmax(state.heights[whole])), (slice(None), slice(None)))
-    first, accepted, score = locator.refine_and_verify(state, candidate, hypotheses, whole)
-    assert accepted and first.confidence >= locator.config.verify.sure_confidence  # the scan does not refute it...
-    assert mssd(first.pose, truth, channel.mesh.vertices, channel.symmetry) > 20.0
-    assert score < locator.config.verify.min_confidence                     # ...but it leaves the walls unexplained
+    for hypothesis in hypotheses[:2]:
+        first, accepted, score = locator.refine_and_verify(state, candidate, [hypothesis], whole)
+        assert accepted and first.confidence >= locator.config.verify.sure_confidence  # the scan does not refute it
+        assert mssd(first.pose, truth, channel.mesh.vertices, channel.symmetry) > 20.0
+        assert score < locator.config.verify.min_confidence                 # ...but it leaves the walls unexplained
     found, accepted, score = locator.search(state, candidate, whole, StageTimer())
     assert accepted and score >= locator.config.verify.min_confidence
     assert mssd(found.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
