@@ -428,6 +428,9 @@ class Locator:
                                             self.model.heights(estimate.pose, state.calibration),
                                             state.calibration, self.config, self.database)
             # -- end of the grasp
+            if accepted and not self.symmetry.continuous:
+                with timer("icp"):
+                    estimate.explanation = explanation_score(self.verdict(state, estimate.pose), explained)
             if not accepted:
                 with timer("segment"):
                     self.look_for_rim(state)
@@ -706,11 +709,11 @@ class Locator:
                  & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
 
-    def rank(self, pick: PoseEstimate) -> tuple[bool, bool, float]:
+    def rank(self, pick: PoseEstimate) -> tuple[bool, bool, bool, float]:
         """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
-        doubtful, one whose pose the scan shows comes before an `ambiguous` one, and then the one the scan shows
-        covered over less of its footprint, a shadowed pixel counting for `LocateConfig.shadow_weight` of a
-        covered one.
+        doubtful, one whose pose the scan shows comes before an `ambiguous` one, one that explains the pixels
+        segmented for it (`explains`) before one that does not, and then the one the scan shows covered over
+        less of its footprint, a shadowed pixel counting for `LocateConfig.shadow_weight` of a covered one.
 
         A pose that may be the other of two is wrong half the time, a part perhaps covered
         by a few percent of its footprint is mostly free (development seeds 140000 and
@@ -722,9 +725,15 @@ class Locator:
         shadowed). But a fifth of a footprint in shadow is likelier covered than a few percent
         seen (development channel standing-0003 of seeds 1200000: 0.3 % covered, 21 % shadowed,
         30 % covered in truth, was picked before a free channel 1.2 % covered, 1.8 % shadowed).
+        Less covered is no sign of right, though: a bracket posed 42 mm off, explaining 38 % of
+        its segment, 0.9 % shadowed, came before two right ones 2.0 % and 3.8 % shadowed that
+        explained theirs (development bracket pile-0006 of seeds 1200000).
         """
         doubtful = self.doubtful(pick)
-        return doubtful, pick.ambiguous, pick.covered + self.config.shadow_weight * pick.shadowed if doubtful else 0.0
+        if not doubtful:
+            return False, False, False, 0.0
+        unexplained = pick.explanation is not None and not self.explains(pick.explanation)
+        return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
 
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""

@@ -70,6 +70,9 @@ class PoseEstimate:
         How the gripper picks it, where `LocateConfig.gripper` is given.
     no_grasp : str or None
         Why the gripper cannot pick it (a rejected part).
+    explanation : float or None
+        How well the pose explains the pixels segmented for it (`registration.locate.explanation_score`),
+        where the pick order asks (a part not sampled as round); None elsewhere.
     """
 
     pose: np.ndarray
@@ -89,6 +92,7 @@ class PoseEstimate:
     grasp: object | None = None
     no_grasp: str | None = None
     overhung: float = 0.0
+    explanation: float | None = None
 
     @property
     def pick_point_mm(self) -> np.ndarray:

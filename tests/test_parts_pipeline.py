@@ -558,6 +558,33 @@ def test_of_doubtful_picks_one_a_fifth_in_shadow_comes_after_one_a_little_covere
     assert [p.template for p in sorted([in_shadow, little_covered], key=locator.rank)] == [1, 0]
 
 
+def test_of_doubtful_picks_one_that_explains_its_segment_comes_before_one_less_shadowed_that_does_not(
+        channel_locator):
+    # development bracket pile-0006 of seeds 1200000: a bracket posed 42 mm off, explaining 38 % of its segment,
+    # 0.9 % shadowed, was picked before two right ones 2.0 % and 3.8 % shadowed that explained 88 % of theirs
+    _, locator = channel_locator
+    explains = locator.config.verify.min_confidence
+    right = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.98, 0, shadowed=0.038, explanation=explains + 0.08)
+    also = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 1.00, 1, shadowed=0.020, explanation=explains + 0.01)
+    wrong = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.92, 2, shadowed=0.009, overhung=0.003,
+                         explanation=explains - 0.42)
+    unknown = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.92, 3, shadowed=0.030)   # (a round part's)
+    assert all(locator.doubtful(p) for p in (right, also, wrong, unknown))
+    order = sorted([right, also, wrong, unknown], key=locator.rank)
+    assert [p.template for p in order] == [1, 3, 0, 2]
+
+
+def test_a_doubtful_pick_that_explains_its_segment_is_picked_before_one_far_off_that_does_not():
+    # development bracket pile-0006 of seeds 1200000, simulated here as the benchmark does (the order above)
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "pile", 1200006)
+    locator = coarse_locator(bracket, STEP_DEG["bracket"])
+    pick = locator.locate(scene.scan).picks[0]
+    match = match_pick(pick.pose, pick.rough_pose, scene.truth, bracket.mesh.vertices, bracket.symmetry)
+    assert locator.doubtful(pick) and locator.explains(pick.explanation)
+    assert match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
+
+
 def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
     # a bolt lying 8 mm above a 12 mm rim: the top-down search finds no rim; once a part fails, the rim is found
     # layer by layer and no part is segmented on it (plate rim-0002 of seeds 160000: five of six candidates were
