@@ -402,7 +402,8 @@ class Locator:
                     break
                 guessed = candidate.guessed(grouping)
                 found, found_accepted, found_score = self.search(state, candidate, grouping, timer, wider=bool(retry),
-                                                                 sure=guessed)
+                                                                 sure=guessed,
+                                                                 or_explained=grouping is candidate.regrouped)
                 result.searches.append(Search(len(result.candidates) - 1, candidate.name_of(grouping),
                                               int(grouping.sum()), found, found_accepted, found_score))
                 # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, a guessed
@@ -521,7 +522,8 @@ class Locator:
         return ~((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
 
     def search(self, state: ScanState, candidate: Candidate, grouping: np.ndarray, timer: "StageTimer",
-               wider: bool = False, sure: bool = False) -> tuple[PoseEstimate | None, bool, float]:
+               wider: bool = False, sure: bool = False,
+               or_explained: bool = False) -> tuple[PoseEstimate | None, bool, float]:
         """Rough poses of `grouping`, refined and verified (`refine_and_verify`).
 
         `wider` (a grouping tried because the one before failed): where no pose is
@@ -531,6 +533,11 @@ class Locator:
         searched wider, a grouping of pieces of several brackets fitted one of them
         35-64 mm off with confidence 0.80-0.94 (development seeds). `sure`: every pose
         found must be sure so (a grouping the algorithms did not make, `Candidate.guessed`).
+        `or_explained`: or explain the grouping (`explains`), where the grouping is all of a
+        part the scan shows, as `Candidate.regrouped` is (an algorithm's grouping and the thin
+        faces its edges ate), which a pose far off does not explain: the last channel of a
+        sequence, open side up, was refused at 0.961-0.967, 0.3 mm off, explaining 86 % of its
+        web and walls (development channel seq00-0006 of seeds 1200000: no pick).
 
         A pose accepted though it explains less of the candidate than the depth check asks
         of its own footprint (`explanation_score` below `VerifyConfig.min_confidence`) is
@@ -567,14 +574,16 @@ class Locator:
             hypotheses = self.rough(state, grouping, ranking=ranking)
         tried = set()
         with timer("icp"):
-            found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping, tried), sure)
+            found = self.surely(self.refine_and_verify(state, candidate, hypotheses, grouping, tried), sure,
+                                or_explained)
         unexplained = found[1] and not self.explains(found[2])
         if (wider and not found[1]) or unexplained:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
             with timer("icp"):
                 other = self.surely(self.refine_and_verify(state, candidate, more, grouping,
-                                                           until_explained=unexplained), sure or not found[1])
+                                                           until_explained=unexplained), sure or not found[1],
+                                    or_explained)
             if other[1] and (not found[1] or self.shows_rather(state, found[0], other[0])):
                 return other
         if self.index.tree is None or (found[1] and found[0].confidence >= self.config.verify.sure_confidence):
@@ -582,16 +591,18 @@ class Locator:
         with timer("ncc"):
             more = [h for h in self.rough(state, grouping, exhaustive=True) if h.template not in tried]
         with timer("icp"):
-            other = self.surely(self.refine_and_verify(state, candidate, more, grouping), sure)
+            other = self.surely(self.refine_and_verify(state, candidate, more, grouping), sure, or_explained)
         if other[0] is not None and (found[0] is None or (other[1], other[2]) > (found[1], found[2])):
             return other
         return found
 
-    def surely(self, found: tuple[PoseEstimate | None, bool, float],
-               sure: bool) -> tuple[PoseEstimate | None, bool, float]:
-        """`found` (estimate, accepted, score), accepted only where sure (`VerifyConfig.sure_confidence`) if `sure`."""
+    def surely(self, found: tuple[PoseEstimate | None, bool, float], sure: bool,
+               or_explained: bool = False) -> tuple[PoseEstimate | None, bool, float]:
+        """`found` (estimate, accepted, score), accepted only where sure (`VerifyConfig.sure_confidence`) if `sure`
+        (or, with `or_explained`, where it explains its grouping: `explains`)."""
         estimate, accepted, score = found
-        if sure and accepted and estimate.confidence < self.config.verify.sure_confidence:
+        if sure and accepted and estimate.confidence < self.config.verify.sure_confidence \
+                and not (or_explained and self.explains(score)):
             return estimate, False, score
         return found
 

@@ -805,8 +805,9 @@ def test_a_window_centred_on_edges_again_is_centred_on_a_surface_and_reaches_the
 @pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() takes for its master the highest "
                    "label anywhere in the window: two channels open side up (the last of a sequence), the edges ate the "
                    "walls' tops of the one at the window's top to fragments, and the master was the longest wall top of "
-                   "the other channel across the window, 40 mm away; no pose of it was accepted, no pick (channel "
-                   "seq00-0006 of seeds 1200000 at build-db's defaults). The master taken among the labels within "
+                   "the other channel across the window, 40 mm away; no pose of it was accepted (channel "
+                   "seq00-0006 of seeds 1200000 at build-db's defaults; picked from a later window since the pose of "
+                   "a grouping regrouped needs only explain it, 2026-12-24). The master taken among the labels within "
                    "join_distance of the peak fixed it and made development bracket rim-0007 of seeds 1100000 worse "
                    "(a covered bracket picked): there the peaks are the rim's top, itself a row of fragments, and the "
                    "labels beside the wall are not the part to take, 2026-12-24")
@@ -824,6 +825,33 @@ def test_the_segment_of_a_window_is_of_the_part_at_its_top_not_of_another_across
     ids = np.where(scene.virtual.measured, scene.virtual.hit_id, -1)
     at_top = ids[candidate.peak]
     assert at_top >= 0 and (ids[candidate.mask] == at_top).mean() > 0.9
+
+
+def test_a_pose_that_explains_the_grouping_regrouped_with_its_eaten_faces_needs_not_be_sure(channel_locator):
+    # development channel seq00-0006 of seeds 1200000: the last channel of a sequence, open side up, found from
+    # its web and the walls' tops its edges ate (`Candidate.regrouped`, a grouping neither algorithm made), was
+    # refused at 0.961-0.967 for not being sure (0.97), 0.3 mm off and explaining 86 % of its web and walls
+    _, locator = channel_locator
+    sure, explains = locator.config.verify.sure_confidence, locator.config.verify.min_confidence
+    pose = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, sure - 0.003, 0)
+    assert locator.surely((pose, True, explains + 0.06), True, or_explained=True)[1]
+    assert not locator.surely((pose, True, explains + 0.06), True)[1]                    # a piece's pose: sure only
+    assert not locator.surely((pose, True, explains - 0.3), True, or_explained=True)[1]  # explaining little
+    assert locator.surely((pose, True, explains - 0.3), False)[1]                        # a grouping the algorithms made
+
+
+def test_the_last_channel_of_a_sequence_open_side_up_is_picked_from_its_web_and_walls():
+    # the scan above, simulated as the benchmark does, on a database at 7.5 deg (at 10-15 deg the web alone gives a
+    # pose the scan accepts)
+    from benchmarks.parts import part_seed
+
+    channel = zoo_part("channel")
+    scene = benchmark_sequence_scene(channel, part_seed(1200000, "channel", "sequence"), 6)
+    result = coarse_locator(channel, 7.5).locate(scene.scan)
+    assert any(s.grouping == "regrouped" and s.accepted for s in result.searches)
+    match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, channel.mesh.vertices,
+                       channel.symmetry)
+    assert match.free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
 @pytest.mark.xfail(strict=True, reason="BUG: registration/refine.py leaves a channel lying on its back, its flat web "
