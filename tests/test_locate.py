@@ -248,9 +248,27 @@ def test_no_candidate_is_cut_out_of_the_floor(bolt, locator):
     assert len(result.candidates) == 1
 
 
-def test_a_scan_whose_picks_are_all_doubtful_looks_further_down(bolt, locator):
+class HigherDoubtful(Locator):
+    """Takes every pick left of x = 50 mm for doubtful."""
+
+    def doubtful(self, pick):
+        return pick.pose[0, 3] < 50.0 or super().doubtful(pick)
+
+
+class HigherRefused(Locator):
+    """Refuses every pose left of x = 50 mm."""
+
+    def search(self, *args, **kwargs):
+        found, accepted, score = super().search(*args, **kwargs)
+        return found, accepted and (found is None or found.pose[0, 3] > 50.0), score
+
+
+@pytest.mark.parametrize("kind", [HigherDoubtful, HigherRefused])
+def test_a_scan_with_no_pick_sure_of_being_free_looks_further_down(bolt, locator, kind):
     # development bracket pile-0002 of seeds 1100000: the six highest parts held no free one, and the pick was a
-    # bracket 2 % covered; the seventh was free. Here the higher of two bolts is taken for doubtful.
+    # bracket 2 % covered; the seventh was free. Development plate crowded-0006 of seeds 1300000: three of the six
+    # candidates went to one peak, each segment another covered plate's, and no pose was accepted; the seventh was
+    # the free plate. Here the higher of two bolts is taken for doubtful, or refused.
     from poses import lying_pose
 
     high = np.eye(4)
@@ -258,38 +276,14 @@ def test_a_scan_whose_picks_are_all_doubtful_looks_further_down(bolt, locator):
     low = lying_pose(bolt.mesh, 65.0, 60.0, yaw_deg=30.0, floor=SMALL_BIN.floor_z_mm)  # ...above one lying
     scene = scan_pile(bolt, np.stack([high, low]), SceneConfig(bin=SMALL_BIN), rng=6)
 
-    class HigherDoubtful(Locator):
-        def doubtful(self, pick):
-            return pick.pose[0, 3] < 50.0 or super().doubtful(pick)
-
     config = replace(locator.config, max_candidates=1, doubt_candidates=1)
-    result = HigherDoubtful(locator.database, config).locate(scene.scan)
+    result = kind(locator.database, config).locate(scene.scan)
     assert len(result.candidates) == 2
     assert np.linalg.norm(result.picks[0].pose[:3, 3] - low[:3, 3]) < 0.5
-    alone = HigherDoubtful(locator.database, replace(config, doubt_candidates=0)).locate(scene.scan)
-    assert len(alone.candidates) == 1 and alone.picks[0].pose[0, 3] < 50.0    # without: the doubtful one
-
-
-def test_a_scan_whose_first_candidates_give_no_pick_looks_further_down(bolt, locator):
-    # development plate crowded-0006 of seeds 1300000: three of the six candidates went to one peak, each
-    # segment another covered plate's, and no pose was accepted; the seventh was the free plate. Here the
-    # higher of two bolts is refused.
-    from poses import lying_pose
-
-    high = np.eye(4)
-    high[:3, 3] = (35.0, 40.0, SMALL_BIN.floor_z_mm - bolt.mesh.vertices[:, 2].min())   # standing on its tip...
-    low = lying_pose(bolt.mesh, 65.0, 60.0, yaw_deg=30.0, floor=SMALL_BIN.floor_z_mm)  # ...above one lying
-    scene = scan_pile(bolt, np.stack([high, low]), SceneConfig(bin=SMALL_BIN), rng=6)
-
-    class HigherRefused(Locator):
-        def search(self, state, candidate, grouping, timer, wider=False, sure=False):
-            found, accepted, score = super().search(state, candidate, grouping, timer, wider, sure)
-            return found, accepted and (found is None or found.pose[0, 3] > 50.0), score
-
-    config = replace(locator.config, max_candidates=1, doubt_candidates=1)
-    result = HigherRefused(locator.database, config).locate(scene.scan)
-    assert len(result.candidates) == 2
-    assert np.linalg.norm(result.picks[0].pose[:3, 3] - low[:3, 3]) < 0.5
-    alone = HigherRefused(locator.database, replace(config, doubt_candidates=0)).locate(scene.scan)
-    assert len(alone.candidates) == 1 and not alone.picks
+    alone = kind(locator.database, replace(config, doubt_candidates=0)).locate(scene.scan)
+    assert len(alone.candidates) == 1
+    if kind is HigherRefused:
+        assert not alone.picks
+    else:
+        assert alone.picks[0].pose[0, 3] < 50.0                            # without: the doubtful one
 
