@@ -533,7 +533,7 @@ class Locator:
         searched wider, a grouping of pieces of several brackets fitted one of them
         35-64 mm off with confidence 0.80-0.94 (development seeds). `sure`: every pose
         found must be sure so (a grouping the algorithms did not make, `Candidate.guessed`).
-        `or_explained`: or explain the grouping (`explains`), where the grouping is all of a
+        `or_explained`: or explain the grouping (`surely`), where the grouping is all of a
         part the scan shows, as `Candidate.regrouped` is (an algorithm's grouping and the thin
         faces its edges ate), which a pose far off does not explain: the last channel of a
         sequence, open side up, was refused at 0.961-0.967, 0.3 mm off, explaining 86 % of its
@@ -599,10 +599,11 @@ class Locator:
     def surely(self, found: tuple[PoseEstimate | None, bool, float], sure: bool,
                or_explained: bool = False) -> tuple[PoseEstimate | None, bool, float]:
         """`found` (estimate, accepted, score), accepted only where sure (`VerifyConfig.sure_confidence`) if `sure`
-        (or, with `or_explained`, where it explains its grouping: `explains`)."""
+        (or, with `or_explained`, where it explains its grouping as the depth check asks of its own footprint: a
+        score of `VerifyConfig.min_confidence`, a part sampled as round too)."""
         estimate, accepted, score = found
         if sure and accepted and estimate.confidence < self.config.verify.sure_confidence \
-                and not (or_explained and self.explains(score)):
+                and not (or_explained and score >= self.config.verify.min_confidence):
             return estimate, False, score
         return found
 
