@@ -429,9 +429,6 @@ class Locator:
                                             self.model.heights(estimate.pose, state.calibration),
                                             state.calibration, self.config, self.database)
             # -- end of the grasp
-            if accepted and not self.symmetry.continuous:
-                with timer("icp"):
-                    estimate.explanation = explanation_score(self.verdict(state, estimate.pose), explained)
             if not accepted:
                 with timer("segment"):
                     self.look_for_rim(state)
@@ -558,9 +555,11 @@ class Locator:
         laid on the web of one on its back and the rest sunk under it where the scan cannot
         refute it, agreed at 1.00, and the right pose, next in line, was left out of both
         (development channel crowded-0001 of seeds 1200000: 24 mm off, picked). Searching
-        for a pose that explains more, a sure one that does not ends nothing: the second
-        of two such channels on their sides came first in the wider search and ended it
-        short of the right pose (development channel standing-0008 of seeds 1300000).
+        for a pose that explains more, only a sure pose that explains more than the one
+        found ends the search: the second of two such channels on their sides came first in
+        the wider search and ended it short of the right pose (development channel
+        standing-0008 of seeds 1300000); ended by no sure pose, the nut's wider searches
+        refined every hypothesis (its ICP time doubled).
 
         With the view tree's search (``rough.search="tree"``), the exhaustive search is
         run too where the tree's best pose is not one the scan agrees with surely, and
@@ -581,9 +580,8 @@ class Locator:
             with timer("ncc"):
                 more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
             with timer("icp"):
-                other = self.surely(self.refine_and_verify(state, candidate, more, grouping,
-                                                           until_explained=unexplained), sure or not found[1],
-                                    or_explained)
+                other = self.surely(self.refine_and_verify(state, candidate, more, grouping, explaining_more_than=(
+                    found[2] if unexplained else None)), sure or not found[1], or_explained)
             if other[1] and (not found[1] or self.shows_rather(state, found[0], other[0])):
                 return other
         if self.index.tree is None or (found[1] and found[0].confidence >= self.config.verify.sure_confidence):
@@ -629,16 +627,15 @@ class Locator:
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],
                           grouping: np.ndarray | None = None, tried: set | None = None,
-                          until_explained: bool = False) -> tuple[PoseEstimate | None, bool, float]:
+                          explaining_more_than: float | None = None) -> tuple[PoseEstimate | None, bool, float]:
         """Refine the hypotheses and keep the one the scan agrees with best.
 
         Best is accepted first, then the highest `explanation_score`, then the least ICP
         residual. A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
-        the hypotheses; with `until_explained`, only one that explains the grouping too
-        (`explains`: the search for a pose that explains more than one found already, which
-        a pose sure but explaining no more would end short of it). Returns the best
-        estimate, whether it is accepted, and its score; the templates refined are added to
-        `tried`, if given.
+        the hypotheses; given `explaining_more_than`, only one whose score is higher (the
+        search for a pose that explains more than one found already, which a pose sure but
+        explaining no more would end short of it). Returns the best estimate, whether it is
+        accepted, and its score; the templates refined are added to `tried`, if given.
         """
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
         best, best_key = None, None
@@ -655,10 +652,11 @@ class Locator:
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
                                     verdict.footprint, overhung=verdict.overhung)
             key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
+            estimate.explanation = key[1]
             if best_key is None or key > best_key:
                 best, best_key = estimate, key
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence \
-                    and (not until_explained or self.explains(key[1])):
+                    and (explaining_more_than is None or key[1] > explaining_more_than):
                 break  # the scan agrees with it so well that no other hypothesis can do better
         if best_key is None:
             return None, False, -np.inf
@@ -789,10 +787,12 @@ class Locator:
         settled = self.settle(state, estimate.pose, verdict)
         if settled is not None and explanation_score(settled[1], grouping) > score:
             best, verdict = self.replaced(estimate, *settled), settled[1]
+            best.explanation = explanation_score(verdict, grouping)
         rivals, turned = self.turned_over(state, best.pose, verdict), False
         for refined, other in rivals:
             if self.told_apart(state, verdict, other) == 2:
                 best, verdict, turned = self.replaced(estimate, refined, other), other, True
+                best.explanation = explanation_score(verdict, grouping)
         if turned:
             # replaced by a turnover: the pick as it is turned back from there, registered as well as the turnover
             # is, rather than as ICP left it (development standing-0007: a channel on its side, its pick 1 mm off,
@@ -822,7 +822,7 @@ class Locator:
                 continue
             score = explanation_score(verdict, grouping)
             if best is None or score > best[2]:
-                best = (self.replaced(estimate, refined, verdict), True, score)
+                best = (replace(self.replaced(estimate, refined, verdict), explanation=score), True, score)
         return best
 
     def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:

@@ -71,8 +71,8 @@ class PoseEstimate:
     no_grasp : str or None
         Why the gripper cannot pick it (a rejected part).
     explanation : float or None
-        How well the pose explains the pixels segmented for it (`registration.locate.explanation_score`),
-        where the pick order asks (a part not sampled as round); None elsewhere.
+        How well the pose explains the pixels segmented for it (`registration.locate.explanation_score`);
+        None for a pose not found from a segment.
     """
 
     pose: np.ndarray
