@@ -785,14 +785,13 @@ class Locator:
         # the pick refined once more, as each turned-over pose is: a turnover that only had a second refinement
         # would otherwise seem to explain the scan better than the pick it came from
         settled = self.settle(state, estimate.pose, verdict)
-        if settled is not None and explanation_score(settled[1], grouping) > score:
-            best, verdict = self.replaced(estimate, *settled), settled[1]
-            best.explanation = explanation_score(verdict, grouping)
+        if settled is not None and (settled_score := explanation_score(settled[1], grouping)) > score:
+            best, verdict = self.replaced(estimate, *settled, settled_score), settled[1]
         rivals, turned = self.turned_over(state, best.pose, verdict), False
         for refined, other in rivals:
             if self.told_apart(state, verdict, other) == 2:
-                best, verdict, turned = self.replaced(estimate, refined, other), other, True
-                best.explanation = explanation_score(verdict, grouping)
+                best = self.replaced(estimate, refined, other, explanation_score(other, grouping))
+                verdict, turned = other, True
         if turned:
             # replaced by a turnover: the pick as it is turned back from there, registered as well as the turnover
             # is, rather than as ICP left it (development standing-0007: a channel on its side, its pick 1 mm off,
@@ -822,7 +821,7 @@ class Locator:
                 continue
             score = explanation_score(verdict, grouping)
             if best is None or score > best[2]:
-                best = (replace(self.replaced(estimate, refined, verdict), explanation=score), True, score)
+                best = (self.replaced(estimate, refined, verdict, score), True, score)
         return best
 
     def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:
@@ -913,11 +912,12 @@ class Locator:
         return refined, verdict
 
     @staticmethod
-    def replaced(estimate: PoseEstimate, refined, verdict) -> PoseEstimate:
-        """`estimate` with the pose of another refinement and its verdict."""
+    def replaced(estimate: PoseEstimate, refined, verdict, explanation: float) -> PoseEstimate:
+        """`estimate` with the pose of another refinement, its verdict and its `explanation_score`."""
         return replace(estimate, pose=refined.pose, fitness=refined.fitness, rmse_mm=refined.rmse_mm,
                        confidence=verdict.confidence, covered=verdict.covered, shadowed=verdict.shadowed,
-                       overhung=verdict.overhung, unobserved_dof=refined.unobserved, footprint=verdict.footprint)
+                       overhung=verdict.overhung, unobserved_dof=refined.unobserved, footprint=verdict.footprint,
+                       explanation=explanation)
 
     def verdict(self, state: ScanState, pose: np.ndarray):
         """The depth check of `pose` in this scan."""

@@ -189,13 +189,17 @@ class Candidate:
         bracket's 1 467 px fitted 46 mm off, accepted at 0.84); so can a pose of the label at the peak (bracket
         crowded-0002 of seeds 1300000: one leg of a covered bracket fitted, the other laid over a shadow, 32 mm
         off, accepted at 0.87)."""
-        return self.algorithm == 0 or (grouping is not self.mask and grouping is not self.alternative)
+        return self.algorithm == 0 or not self.made(grouping)
+
+    def made(self, grouping: np.ndarray) -> bool:
+        """Whether `grouping` is one the algorithms made: `mask` or `alternative`."""
+        return grouping is self.mask or grouping is self.alternative
 
     def judged(self, grouping: np.ndarray) -> np.ndarray:
         """The pixels a pose found from `grouping` must explain: it, and the thin faces its edges ate
         (`regrouped`), which a bracket's leg turned down into the pile leaves unexplained where the scan shows
         it standing up; a piece (`pieces`) only itself, the rest of the grouping being another part."""
-        if self.regrouped is None or (grouping is not self.mask and grouping is not self.alternative):
+        if self.regrouped is None or not self.made(grouping):
             return grouping
         return grouping | self.regrouped
 
@@ -402,14 +406,14 @@ def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig
 
 
 def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibration: Calibration,
-                  config: SegmentConfig, near: np.ndarray | None = None) -> list[int]:
+                  config: SegmentConfig, near: tuple[slice, slice] | None = None) -> list[int]:
     """Labels that make up the topmost part when edges split it (thesis §3.4, second algorithm).
 
     Labels smaller than a fragment, or larger than a whole part, are dropped; the master label is the one with the
-    highest mean height (of those with a pixel in `near`, if given: none there, no part); labels whose mean height
-    above the cut is under `master_fraction` of the master's are dropped; the rest join the master if their
-    centres (middle of their bounding box, as in the thesis) lie closer to the
-    master's than `join_distance_mm`.
+    highest mean height (of those with a pixel in the window `near`, if given: none there, no part); labels whose
+    mean height above the cut is under `master_fraction` of the master's are dropped; the rest join the master if
+    their centres (middle of their bounding box, as in the thesis) lie closer to the master's than
+    `join_distance_mm`.
     """
     # A fragment is neither smaller than the smallest feature nor larger than a whole part (the floor).
     all_regions = Regions(labels)
@@ -617,7 +621,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         peak = surface_peak(usable, keep, config)
         window, local, labels, fine = _window_at(peak, usable, keep, config, calibration)
     # a peak whose window gave a candidate already, of another part across the window: its own part now, or none
-    near = _around(peak, window, local.shape) if peak in centred else None
+    near = _near_peak(peak, window) if peak in centred else None
     cut = top - config.cut_depth_mm
 
     one = algorithm_one(labels, local, config)
@@ -668,12 +672,10 @@ def surface_labels(labels: np.ndarray, fine: np.ndarray, config: SegmentConfig) 
     return (coarse_area[labels] >= config.min_area_px) | (fine_area[fine] >= config.fragment_area_px)
 
 
-def _around(peak: tuple[int, int], window: tuple[slice, slice], shape: tuple[int, int]) -> np.ndarray:
-    """(h, w) bool in the window: the pixels within `RECLAIM_PX` of `peak`."""
+def _near_peak(peak: tuple[int, int], window: tuple[slice, slice]) -> tuple[slice, slice]:
+    """The window's pixels within `RECLAIM_PX` of `peak` (a scan pixel), as slices of the window."""
     r, c = peak[0] - window[0].start, peak[1] - window[1].start
-    around = np.zeros(shape, bool)
-    around[max(0, r - RECLAIM_PX):r + RECLAIM_PX + 1, max(0, c - RECLAIM_PX):c + RECLAIM_PX + 1] = True
-    return around
+    return slice(max(0, r - RECLAIM_PX), r + RECLAIM_PX + 1), slice(max(0, c - RECLAIM_PX), c + RECLAIM_PX + 1)
 
 
 def _on_surface(peak: tuple[int, int], window: tuple[slice, slice], local: np.ndarray, labels: np.ndarray,
@@ -681,7 +683,7 @@ def _on_surface(peak: tuple[int, int], window: tuple[slice, slice], local: np.nd
     """Whether the window's peak is a surface's pixel or of its outline: a pixel of `surface_labels` within the
     `RECLAIM_PX` pixels `reclaim_edges` gives back, no lower than a fine edge step for each."""
     r, c = peak[0] - window[0].start, peak[1] - window[1].start
-    near = (slice(max(0, r - RECLAIM_PX), r + RECLAIM_PX + 1), slice(max(0, c - RECLAIM_PX), c + RECLAIM_PX + 1))
+    near = _near_peak(peak, window)
     with np.errstate(invalid="ignore"):
         close = local[near] >= local[r, c] - RECLAIM_PX * config.fine_edge_jump_mm
     return bool((surface_labels(labels, fine, config)[near] & close).any())
