@@ -396,7 +396,7 @@ class Locator:
             if candidate is None or self.on_the_floor(state, candidate):
                 break
             result.candidates.append(candidate)
-            estimate, accepted = None, False
+            estimate, accepted, score = None, False, -np.inf
             for retry, grouping in enumerate(candidate.groupings):  # the next grouping only if the one before fails
                 if accepted:
                     break
@@ -434,8 +434,7 @@ class Locator:
                     self.look_for_rim(state)
             if estimate is not None:
                 (result.picks if accepted else result.rejected).append(estimate)
-            state.set_aside(candidate.mask if estimate is None else candidate.mask | estimate.footprint,
-                            self.config.source_margin_px)
+            state.set_aside(self.searched(candidate, estimate, accepted, score), self.config.source_margin_px)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
         # top down as found, but a pick that may lie under something comes after those that do not
@@ -744,6 +743,22 @@ class Locator:
             return False, False, False, 0.0
         unexplained = pick.explanation is not None and not self.explains(pick.explanation)
         return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
+
+    def searched(self, candidate: Candidate, estimate: PoseEstimate | None, accepted: bool,
+                 score: float) -> np.ndarray:
+        """The pixels a candidate's search is done with, set aside from the search for further parts: its mask and
+        the pose's footprint; of a pose accepted that does not explain its segment (`explains`), the footprint only.
+
+        The rest of such a segment is other parts, which a mask over several hides from every later candidate
+        (development bracket rim-0003 of seeds 1400000: one mask over three brackets, the two free ones and one
+        beneath them; the one beneath was found, doubtful, explaining 27 % of the mask, and the free two set
+        aside with it: the doubtful one was picked). A pose refused explains nothing for certain: its candidate
+        is set aside whole."""
+        if estimate is None:
+            return candidate.mask
+        if accepted and not self.explains(score):
+            return estimate.footprint
+        return candidate.mask | estimate.footprint
 
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""

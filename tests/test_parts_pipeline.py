@@ -892,3 +892,23 @@ def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_
     refined = locator.refine(state, locator.source_points(state, start), start)
     assert refined.unobserved == 1
     assert mssd(refined.pose, truth, dowel.mesh.vertices, dowel.symmetry) < 0.5
+
+
+def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_for_further_parts():
+    # development bracket rim-0003 of seeds 1400000, simulated here as the benchmark does: the first candidate's
+    # mask held three brackets, the two free ones and one beneath them. The pose of the one beneath was accepted,
+    # doubtful (17 % of it in shadow, 8 % covered in truth), explaining a quarter of the mask, and the whole mask
+    # was set aside with it: the two free brackets were never segmented again, and the covered one was picked.
+    # Only the pose's footprint is set aside where it does not explain its segment.
+    # (On the suite's 15 deg database the pose beneath is refused and the free ones found without the fix; at 14 deg
+    # it is accepted, as on build-db's.)
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "rim", 1401003)
+    result = coarse_locator(bracket, 14.0).locate(scene.scan)
+    free = {r["id"] for r in scene.truth["instances"] if r["pickable"]}
+    ids = np.where(scene.virtual.measured, scene.virtual.hit_id, -1)
+    first = result.candidates[0]
+    assert len(free & set(np.unique(ids[first.mask]))) == 2
+    match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, bracket.mesh.vertices,
+                       bracket.symmetry)
+    assert match.instance in free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
