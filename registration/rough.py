@@ -130,6 +130,11 @@ class RoughConfig:
     memory_limit_bytes : int or None
         Memory the search's index and one block may take; None: half the machine's. A
         database that needs more is refused when the index is built.
+    edge_slope_deg : float
+        A pooled template block whose heights span more than a surface this steep does
+        across the block holds a depth edge inside the template (a bracket's standing leg
+        beside the leg it stands on), and is left out of the coarse comparison, as the
+        outline is (`coarse_templates`).
     """
 
     coarse_factor: int = 4
@@ -149,6 +154,13 @@ class RoughConfig:
     tree_reach_steps: int = 1
     block_templates: int | None = None
     memory_limit_bytes: int | None = None
+    edge_slope_deg: float = 65.0
+
+    def edge_span_mm(self, calibration: Calibration) -> float:
+        """The most a pooled block's heights span on one surface: `edge_slope_deg` across `coarse_factor`
+        pixels of the finer pitch."""
+        pitch = min(calibration.x_pitch_mm, calibration.y_pitch_mm)
+        return self.coarse_factor * pitch * math.tan(math.radians(self.edge_slope_deg))
 
 
 @dataclass
@@ -319,7 +331,8 @@ def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int]
     return windows[rows, cols].reshape(len(corners), -1), valid_windows[rows, cols].reshape(len(corners), -1)
 
 
-def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
+         max_span: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Pool `factor` x `factor` blocks of valid pixels into their median.
 
     Works on the last two axes; rows and columns beyond a whole block are dropped.
@@ -327,7 +340,8 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) 
     float between a part's top and the floor under its outline. A block is valid if at
     least `share` of it is: a quarter for a scan, so that a strip two pixels wide still
     shows at a pooling of four; most of it for a template's inner mask, which must not
-    grow over its outline.
+    grow over its outline. A block whose valid values span more than `max_span` is not
+    (a depth edge: its median is one surface or the other, or between them).
     """
     if factor == 1:
         return stack, mask
@@ -339,6 +353,8 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) 
     count = np.isfinite(blocks).sum(axis=-1)
     median = nan_median(blocks)
     valid = count >= share * factor * factor
+    if np.isfinite(max_span):   # (fmax and fmin skip NaN, and give NaN for a block of none: not valid)
+        valid &= np.fmax.reduce(blocks, axis=-1) - np.fmin.reduce(blocks, axis=-1) <= max_span
     return np.where(valid, median, 0.0), valid
 
 
@@ -442,8 +458,11 @@ class TemplateIndex:
 
     @classmethod
     def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1,
-              memory_limit_bytes: int | None = None, start_nodes: int | None = None) -> "TemplateIndex":
+              memory_limit_bytes: int | None = None, start_nodes: int | None = None,
+              edge_span_mm: float = np.inf) -> "TemplateIndex":
         """Pool and flatten every template; refuse (`DatabaseError`) a database whose index would not fit.
+
+        Blocks whose heights span more than `edge_span_mm` are left out (`coarse_templates`).
 
         With `start_nodes`, the view tree is made ready for `tree_search` (built if the
         database has none stored).
@@ -455,7 +474,7 @@ class TemplateIndex:
         weights = np.empty((3, k, p), np.float32)
         outline = np.empty((k, p), np.float32)
         for first, depth, mask in database.templates.chunks(max(1, INDEX_CHUNK_BYTES // (8 * h * w))):
-            chunk = coarse_templates(depth, mask, factor, edge_px)
+            chunk = coarse_templates(depth, mask, factor, edge_px, edge_span_mm)
             weights[:, first:first + len(depth)] = chunk.weights
             outline[first:first + len(depth)] = chunk.outline
             database.templates.release()  # read once: the fine search pages in the few templates it needs
@@ -516,10 +535,19 @@ def children_of(order: np.ndarray, start: np.ndarray, nodes: np.ndarray) -> tupl
     return order[np.repeat(low, counts) + within], owner
 
 
-def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: int) -> TemplateStack:
-    """(K, h, w) templates pooled by `factor`: heights over their inner masks, and their outlines."""
+def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: int,
+                     edge_span_mm: float = np.inf) -> TemplateStack:
+    """(K, h, w) templates pooled by `factor`: heights over their inner masks, and their outlines.
+
+    A block on a depth edge inside the template (its heights span more than `edge_span_mm`)
+    is left out of the inner mask, as the outline is: the coarse grid places a template up
+    to half a block off, and there a block of a bracket's standing leg, 18 mm above the leg
+    it stands on, is compared with the other surface. A few such blocks outweighed the
+    whole rest of the part: the template of a free bracket's true pose ranked 611th of
+    15 120, 8 times the best's error (development bracket pile-0008 of seeds 1400000).
+    """
     inner = inner_masks(mask, edge_px)
-    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE)
+    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE, edge_span_mm)
     _, outline = pool(depth, mask, factor, OUTLINE_BLOCK_SHARE)
     return TemplateStack.of(pooled, outline, inner_mask & outline, with_order=False)
 

@@ -912,3 +912,18 @@ def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_f
     match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, bracket.mesh.vertices,
                        bracket.symmetry)
     assert match.instance in free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
+
+
+def test_a_free_bracket_with_a_leg_standing_up_is_found_from_its_own_segment():
+    # development bracket pile-0008 of seeds 1400000, simulated here as the benchmark does: a free bracket, its long
+    # leg flat and its short one standing up, its own segment; the coarse search compared the standing leg's blocks
+    # with the flat leg a placement off, the right template ranked 611th, and the pose found put a leg down into
+    # the floor (refused). Blocks on a depth edge inside a template are not compared (`coarse_templates`).
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "pile", 1400008)
+    result = coarse_locator(bracket, STEP_DEG["bracket"]).locate(scene.scan)
+    first = result.searches[0]
+    assert first.candidate == 0 and first.grouping == "mask" and first.accepted
+    match = match_pick(first.estimate.pose, first.estimate.rough_pose, scene.truth, bracket.mesh.vertices,
+                       bracket.symmetry)
+    assert match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
