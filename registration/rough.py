@@ -51,6 +51,8 @@ from scanner.calibration import Calibration
 # Share of a pooled template block that must lie inside the template's inner mask, or outline.
 INNER_BLOCK_SHARE = 0.75
 OUTLINE_BLOCK_SHARE = 0.5
+# A template whose inner blocks are more than this share on depth edges is compared on them (`coarse_templates`).
+EDGE_BLOCKS_MAX_SHARE = 0.5
 # Axis directions closer than this (as unit-vector components) are one view.
 VIEW_TOLERANCE = 1e-6
 # Clipped means that pull the offset of the robust depth error toward the bulk of the pixels.
@@ -331,8 +333,7 @@ def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int]
     return windows[rows, cols].reshape(len(corners), -1), valid_windows[rows, cols].reshape(len(corners), -1)
 
 
-def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
-         max_span: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Pool `factor` x `factor` blocks of valid pixels into their median.
 
     Works on the last two axes; rows and columns beyond a whole block are dropped.
@@ -340,8 +341,7 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
     float between a part's top and the floor under its outline. A block is valid if at
     least `share` of it is: a quarter for a scan, so that a strip two pixels wide still
     shows at a pooling of four; most of it for a template's inner mask, which must not
-    grow over its outline. A block whose valid values span more than `max_span` is not
-    (a depth edge: its median is one surface or the other, or between them).
+    grow over its outline.
     """
     if factor == 1:
         return stack, mask
@@ -353,9 +353,17 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
     count = np.isfinite(blocks).sum(axis=-1)
     median = nan_median(blocks)
     valid = count >= share * factor * factor
-    if np.isfinite(max_span):   # (fmax and fmin skip NaN, and give NaN for a block of none: not valid)
-        valid &= np.fmax.reduce(blocks, axis=-1) - np.fmin.reduce(blocks, axis=-1) <= max_span
     return np.where(valid, median, 0.0), valid
+
+
+def block_span(stack: np.ndarray, mask: np.ndarray, factor: int) -> np.ndarray:
+    """How far the valid values of each `factor` x `factor` block (as `pool` makes them) span: NaN for a block of
+    none."""
+    *lead, h, w = stack.shape
+    hh, ww = h // factor * factor, w // factor * factor
+    blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(*lead, hh // factor, factor, ww // factor, factor)
+    return np.fmax.reduce(np.fmax.reduce(blocks, axis=-1), axis=-2) - \
+        np.fmin.reduce(np.fmin.reduce(blocks, axis=-1), axis=-2)   # (fmax and fmin skip NaN)
 
 
 def nan_median(values: np.ndarray) -> np.ndarray:
@@ -545,9 +553,18 @@ def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: 
     it stands on, is compared with the other surface. A few such blocks outweighed the
     whole rest of the part: the template of a free bracket's true pose ranked 611th of
     15 120, 8 times the best's error (development bracket pile-0008 of seeds 1400000).
+    Not where such blocks are most of a template's (more than `EDGE_BLOCKS_MAX_SHARE`):
+    a U-channel standing on end shows its thin top beside steep walls and nothing else,
+    and left with none, its true template had no score at all (development channel
+    pile-0007 of seeds 1400000: picked 1.0 mm off instead of 0.5).
     """
     inner = inner_masks(mask, edge_px)
-    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE, edge_span_mm)
+    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE)
+    if np.isfinite(edge_span_mm):
+        with np.errstate(invalid="ignore"):
+            edge = inner_mask & (block_span(depth, inner, factor) > edge_span_mm)
+        mostly = edge.sum(axis=(-2, -1)) > EDGE_BLOCKS_MAX_SHARE * inner_mask.sum(axis=(-2, -1))
+        inner_mask = inner_mask & ~(edge & ~mostly[..., None, None])
     _, outline = pool(depth, mask, factor, OUTLINE_BLOCK_SHARE)
     return TemplateStack.of(pooled, outline, inner_mask & outline, with_order=False)
 
@@ -631,7 +648,8 @@ class SearchWindow:
 
 def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, index: TemplateIndex,
                 calibration: Calibration, config: RoughConfig, distance=None,
-                ranking: tuple[np.ndarray, np.ndarray] | None = None) -> list[Hypothesis]:
+                ranking: tuple[np.ndarray, np.ndarray] | None = None,
+                lowest_mm: float | None = None) -> list[Hypothesis]:
     """Rough poses of the segmented candidate, best first.
 
     A placement is scored by its depth error (RMS height difference once the best
@@ -657,6 +675,9 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     ranking : (ranked, corners), optional
         Step 1's answer for these very inputs (`coarse_ranking`), made already for at
         least `config.refine_count` templates: its first `refine_count` are re-scored.
+    lowest_mm : float, optional
+        A placement that puts the part's lowest point below this (into the floor, farther
+        than refinement can lift it) is no hypothesis, and leaves its place to the next.
 
     Returns
     -------
@@ -672,7 +693,8 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
         ranked, corners = ranking[0][:config.refine_count], ranking[1][:config.refine_count]
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
                              config.robust_mm, config.min_iou, index.pixels)
-    chosen = distinct(placements, db.rotations, distance, config)
+    above = None if lowest_mm is None else (lambda k, corner: base_height(db, window, k, corner) >= lowest_mm)
+    chosen = distinct(placements, db.rotations, distance, config, above)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
 
 
@@ -1023,8 +1045,7 @@ def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, cor
     h, w = db.template_shape
     r, c = np.rint(corner).astype(int)
     template, mask = db.depth[k].astype(np.float32), db.mask[k]
-    inside = mask & window.valid[r:r + h, c:c + w]
-    base = float(np.median(window.heights[r:r + h, c:c + w][inside] - template[inside]))
+    base = base_height(db, window, k, corner)
     # OpenCV's masked TM_CCOEFF_NORMED (the thesis's normxcorr2) has no per-pixel scan mask:
     # missing scan pixels take their nearest valid neighbour's height.
     patch = _fill_missing(window.heights[r:r + h, c:c + w], window.valid[r:r + h, c:c + w]).astype(np.float32)
@@ -1034,13 +1055,26 @@ def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, cor
                       (float(peak[0]), float(peak[1])))
 
 
+def base_height(db: TemplateDatabase, window: "SearchWindow", k: int, corner: np.ndarray) -> float:
+    """Where template `k` placed at `corner` puts its base plane (the part's lowest point): the median height
+    difference between scan and template over the pixels both show."""
+    h, w = db.template_shape
+    r, c = np.rint(corner).astype(int)
+    template, mask = db.depth[k].astype(np.float32), db.mask[k]
+    inside = mask & window.valid[r:r + h, c:c + w]
+    return float(np.median(window.heights[r:r + h, c:c + w][inside] - template[inside]))
+
+
 def distinct(placements: list[tuple[int, np.ndarray]], rotations: np.ndarray, distance,
-             config: RoughConfig) -> list[tuple[int, np.ndarray]]:
-    """Step 3: the best `top_k` placements whose templates' orientations differ by `distinct_deg` or more."""
+             config: RoughConfig, possible=None) -> list[tuple[int, np.ndarray]]:
+    """Step 3: the best `top_k` placements whose templates' orientations differ by `distinct_deg` or more (and,
+    given ``possible(k, corner) -> bool``, that are possible: a placement that is not takes no place)."""
     chosen: list[tuple[int, np.ndarray]] = []
     for k, corner in placements:
         if distance is not None and any(
                 distance(rotations[k], rotations[other]) < config.distinct_deg for other, _ in chosen):
+            continue
+        if possible is not None and not possible(k, corner):
             continue
         chosen.append((k, corner))
         if len(chosen) == config.top_k:
