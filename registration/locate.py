@@ -610,21 +610,7 @@ class Locator:
         """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked; from
         `ranking`, the coarse search's, if made already: `coarse_ranking`)."""
         return rough_poses(state.heights, state.searchable(), grouping, self.index, state.calibration,
-                           self.rough_config(exhaustive, wider), distance=self.rotation_distance, ranking=ranking,
-                           lowest_mm=self.lowest_placement_mm(state))
-
-    def lowest_placement_mm(self, state: ScanState) -> float | None:
-        """How low a rough pose may put the part's lowest point: below the floor by as much as the depth check lets
-        a pose sink (`VerifyConfig.floor_tolerance_mm`) and refinement's two ICP runs can lift it
-        (`RefineConfig.max_shift_mm` each); None where the scan has no floor.
-
-        A rough pose below that is refused whatever refinement does, and took the place of one that might not be:
-        a free bracket, one leg flat and the other standing up by the rim, NCC's poses of it with that leg put
-        pointing down into the floor filled five of the six places (development bracket rim-0001 of seeds
-        1400000)."""
-        if state.floor_mm is None:
-            return None
-        return state.floor_mm - self.config.verify.floor_tolerance_mm - 2 * self.config.refine.max_shift_mm
+                           self.rough_config(exhaustive, wider), distance=self.rotation_distance, ranking=ranking)
 
     def ranking(self, state: ScanState, grouping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The exhaustive coarse search's ranking of `grouping`, long enough for the wider search too."""

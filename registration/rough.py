@@ -648,8 +648,7 @@ class SearchWindow:
 
 def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, index: TemplateIndex,
                 calibration: Calibration, config: RoughConfig, distance=None,
-                ranking: tuple[np.ndarray, np.ndarray] | None = None,
-                lowest_mm: float | None = None) -> list[Hypothesis]:
+                ranking: tuple[np.ndarray, np.ndarray] | None = None) -> list[Hypothesis]:
     """Rough poses of the segmented candidate, best first.
 
     A placement is scored by its depth error (RMS height difference once the best
@@ -675,9 +674,6 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     ranking : (ranked, corners), optional
         Step 1's answer for these very inputs (`coarse_ranking`), made already for at
         least `config.refine_count` templates: its first `refine_count` are re-scored.
-    lowest_mm : float, optional
-        A placement that puts the part's lowest point below this (into the floor, farther
-        than refinement can lift it) is no hypothesis, and leaves its place to the next.
 
     Returns
     -------
@@ -693,8 +689,7 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
         ranked, corners = ranking[0][:config.refine_count], ranking[1][:config.refine_count]
     placements = fine_search(db, window, ranked, corners, (f + 1) // 2, config.min_coverage, index.edge_px,
                              config.robust_mm, config.min_iou, index.pixels)
-    above = None if lowest_mm is None else (lambda k, corner: base_height(db, window, k, corner) >= lowest_mm)
-    chosen = distinct(placements, db.rotations, distance, config, above)
+    chosen = distinct(placements, db.rotations, distance, config)
     return [placement_hypothesis(db, window, k, corner, calibration) for k, corner in chosen]
 
 
@@ -1045,7 +1040,8 @@ def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, cor
     h, w = db.template_shape
     r, c = np.rint(corner).astype(int)
     template, mask = db.depth[k].astype(np.float32), db.mask[k]
-    base = base_height(db, window, k, corner)
+    inside = mask & window.valid[r:r + h, c:c + w]
+    base = float(np.median(window.heights[r:r + h, c:c + w][inside] - template[inside]))
     # OpenCV's masked TM_CCOEFF_NORMED (the thesis's normxcorr2) has no per-pixel scan mask:
     # missing scan pixels take their nearest valid neighbour's height.
     patch = _fill_missing(window.heights[r:r + h, c:c + w], window.valid[r:r + h, c:c + w]).astype(np.float32)
@@ -1055,26 +1051,13 @@ def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, cor
                       (float(peak[0]), float(peak[1])))
 
 
-def base_height(db: TemplateDatabase, window: "SearchWindow", k: int, corner: np.ndarray) -> float:
-    """Where template `k` placed at `corner` puts its base plane (the part's lowest point): the median height
-    difference between scan and template over the pixels both show."""
-    h, w = db.template_shape
-    r, c = np.rint(corner).astype(int)
-    template, mask = db.depth[k].astype(np.float32), db.mask[k]
-    inside = mask & window.valid[r:r + h, c:c + w]
-    return float(np.median(window.heights[r:r + h, c:c + w][inside] - template[inside]))
-
-
 def distinct(placements: list[tuple[int, np.ndarray]], rotations: np.ndarray, distance,
-             config: RoughConfig, possible=None) -> list[tuple[int, np.ndarray]]:
-    """Step 3: the best `top_k` placements whose templates' orientations differ by `distinct_deg` or more (and,
-    given ``possible(k, corner) -> bool``, that are possible: a placement that is not takes no place)."""
+             config: RoughConfig) -> list[tuple[int, np.ndarray]]:
+    """Step 3: the best `top_k` placements whose templates' orientations differ by `distinct_deg` or more."""
     chosen: list[tuple[int, np.ndarray]] = []
     for k, corner in placements:
         if distance is not None and any(
                 distance(rotations[k], rotations[other]) < config.distinct_deg for other, _ in chosen):
-            continue
-        if possible is not None and not possible(k, corner):
             continue
         chosen.append((k, corner))
         if len(chosen) == config.top_k:

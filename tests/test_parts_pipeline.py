@@ -928,25 +928,3 @@ def test_a_free_bracket_with_a_leg_standing_up_is_found_from_its_own_segment():
                        bracket.symmetry)
     assert match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
 
-
-def test_rough_poses_that_put_the_part_into_the_floor_leave_their_places_to_the_next():
-    # development bracket rim-0001 of seeds 1400000, simulated here as the benchmark does: a free bracket, one leg
-    # flat and the other standing up by the rim. Seen from above, the flat leg with the other pointing down into
-    # the floor shows nearly the same; NCC's poses of that filled most of the six places (each refused, 9-10 mm
-    # into the floor), and the one left was refined 20 mm off and picked at 0.84 on build-db's database. (At the
-    # suite's 15 deg no template near the truth ranks high; at 13 deg one does, behind the sunk ones.)
-    bracket = zoo_part("bracket")
-    scene = benchmark_scene(bracket, "rim", 1401001)
-    locator = coarse_locator(bracket, 13.0)
-    result = locator.locate(scene.scan)
-    state = locator.prepare(scene.scan)
-    lowest = locator.lowest_placement_mm(state)
-    assert lowest is not None and lowest < state.floor_mm - locator.config.verify.floor_tolerance_mm
-    hypotheses = locator.rough(state, result.candidates[0].mask)
-    assert len(hypotheses) == locator.config.rough.top_k
-    assert all(locator.model.lowest_mm(h.pose) >= lowest - 1e-6 for h in hypotheses)
-    first = result.searches[0]
-    assert first.candidate == 0 and first.grouping == "mask" and first.accepted
-    match = match_pick(first.estimate.pose, first.estimate.rough_pose, scene.truth, bracket.mesh.vertices,
-                       bracket.symmetry)
-    assert match.instance == 8 and match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
