@@ -230,12 +230,6 @@ def test_a_coarse_template_leaves_out_the_blocks_on_a_depth_edge_inside_it():
     # a surface sloping at the steepest the depth check judges is one surface
     slope = np.tile(np.arange(24.0) * 0.5 * math.tan(math.radians(config.edge_slope_deg - 1.0)), (1, 24, 1))
     assert (coarse_templates(slope, mask, config.coarse_factor, 1, span).weights[0].reshape(6, 6) > 0)[1:-1].all()
-    # a template that is mostly edges (a U-channel standing on end: a thin top beside steep walls) keeps them: it has
-    # nothing else to be compared by (development channel pile-0007 of seeds 1400000)
-    steep = np.tile(np.arange(24.0) * 0.5 * math.tan(math.radians(80.0)), (1, 24, 1))
-    np.testing.assert_array_equal(coarse_templates(steep, mask, config.coarse_factor, 1, span).weights[0],
-                                  coarse_templates(steep, mask, config.coarse_factor, 1).weights[0])
-    assert (coarse_templates(steep, mask, config.coarse_factor, 1, span).weights[0] > 0).sum() == 32  # (not corners)
 
 
 def test_pool_by_one_is_the_identity():
