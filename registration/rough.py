@@ -51,6 +51,8 @@ from scanner.calibration import Calibration
 # Share of a pooled template block that must lie inside the template's inner mask, or outline.
 INNER_BLOCK_SHARE = 0.75
 OUTLINE_BLOCK_SHARE = 0.5
+# A template whose inner blocks are more than this share on depth edges is compared on them (`coarse_templates`).
+EDGE_BLOCKS_MAX_SHARE = 0.3
 # Axis directions closer than this (as unit-vector components) are one view.
 VIEW_TOLERANCE = 1e-6
 # Clipped means that pull the offset of the robust depth error toward the bulk of the pixels.
@@ -331,8 +333,7 @@ def shifted_patches(image: np.ndarray, valid: np.ndarray, shape: tuple[int, int]
     return windows[rows, cols].reshape(len(corners), -1), valid_windows[rows, cols].reshape(len(corners), -1)
 
 
-def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
-         max_span: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """Pool `factor` x `factor` blocks of valid pixels into their median.
 
     Works on the last two axes; rows and columns beyond a whole block are dropped.
@@ -340,8 +341,7 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
     float between a part's top and the floor under its outline. A block is valid if at
     least `share` of it is: a quarter for a scan, so that a strip two pixels wide still
     shows at a pooling of four; most of it for a template's inner mask, which must not
-    grow over its outline. A block whose valid values span more than `max_span` is not
-    (a depth edge: its median is one surface or the other, or between them).
+    grow over its outline.
     """
     if factor == 1:
         return stack, mask
@@ -353,9 +353,17 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25,
     count = np.isfinite(blocks).sum(axis=-1)
     median = nan_median(blocks)
     valid = count >= share * factor * factor
-    if np.isfinite(max_span):   # (fmax and fmin skip NaN, and give NaN for a block of none: not valid)
-        valid &= np.fmax.reduce(blocks, axis=-1) - np.fmin.reduce(blocks, axis=-1) <= max_span
     return np.where(valid, median, 0.0), valid
+
+
+def block_span(stack: np.ndarray, mask: np.ndarray, factor: int) -> np.ndarray:
+    """How far the valid values of each `factor` x `factor` block (as `pool` makes them) span: NaN for a block of
+    none."""
+    *lead, h, w = stack.shape
+    hh, ww = h // factor * factor, w // factor * factor
+    blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(*lead, hh // factor, factor, ww // factor, factor)
+    return np.fmax.reduce(np.fmax.reduce(blocks, axis=-1), axis=-2) - \
+        np.fmin.reduce(np.fmin.reduce(blocks, axis=-1), axis=-2)   # (fmax and fmin skip NaN)
 
 
 def nan_median(values: np.ndarray) -> np.ndarray:
@@ -545,9 +553,22 @@ def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: 
     it stands on, is compared with the other surface. A few such blocks outweighed the
     whole rest of the part: the template of a free bracket's true pose ranked 611th of
     15 120, 8 times the best's error (development bracket pile-0008 of seeds 1400000).
+    Not where they are more than `EDGE_BLOCKS_MAX_SHARE` of a template's: compared over
+    the rest only, a template mostly of edges (a plate on its edge, a channel standing on
+    end) is judged by its few flat blocks, and they fit anything flat: on a plate's pile
+    scans templates 73-81 % edges ranked first and the plate's own 67th (development
+    plate pile scans of seeds 90000: twice the groupings searched); left with none, a
+    channel standing on end had no coarse score for its true template (development
+    channel pile-0007 of seeds 1400000: picked 1.0 mm off instead of 0.5). A bracket's
+    true template with its leg standing up is 11-25 % edges.
     """
     inner = inner_masks(mask, edge_px)
-    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE, edge_span_mm)
+    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE)
+    if np.isfinite(edge_span_mm):
+        with np.errstate(invalid="ignore"):
+            edge = inner_mask & (block_span(depth, inner, factor) > edge_span_mm)
+        mostly = edge.sum(axis=(-2, -1)) > EDGE_BLOCKS_MAX_SHARE * inner_mask.sum(axis=(-2, -1))
+        inner_mask = inner_mask & ~(edge & ~mostly[..., None, None])
     _, outline = pool(depth, mask, factor, OUTLINE_BLOCK_SHARE)
     return TemplateStack.of(pooled, outline, inner_mask & outline, with_order=False)
 

@@ -14,8 +14,8 @@ from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.rough import (RoughConfig, SearchWindow, TemplateIndex, TemplateStack, coarse_search,
-                                coarse_templates, distinct, fine_search, inner_masks, masked_ncc,
+from registration.rough import (EDGE_BLOCKS_MAX_SHARE, RoughConfig, SearchWindow, TemplateIndex, TemplateStack,
+                                coarse_search, coarse_templates, distinct, fine_search, inner_masks, masked_ncc,
                                 numpy_placement_error, placement_error, placement_hypothesis, pool, rough_poses,
                                 search_window, shifted_patches, template_pose, tree_search, truncated_depth_error)
 from scanner.calibration import Calibration
@@ -213,23 +213,31 @@ def test_pool_respects_the_share_rule():
 
 
 def test_a_coarse_template_leaves_out_the_blocks_on_a_depth_edge_inside_it():
-    # a bracket's standing leg (18 mm up, 4 px thick) beside the flat leg it stands on, as a 24 x 24 px template
+    # a bracket's standing leg (18 mm up, 4 px thick) beside the flat leg it stands on, as a 40 x 40 px template
     # pooled by 4: a block holding both surfaces has a median of one, the other or between, and a placement half a
     # block off compares it with the other surface (development bracket pile-0008 of seeds 1400000)
-    depth = np.full((1, 24, 24), 2.0)
-    depth[0, :, 10:14] = 20.0            # the standing leg's top, across blocks 2 (cols 8-11) and 3 (12-15)
-    mask = np.ones((1, 24, 24), bool)
+    depth = np.full((1, 40, 40), 2.0)
+    depth[0, :, 18:22] = 20.0            # the standing leg's top, across blocks 4 (cols 16-19) and 5 (20-23)
+    mask = np.ones((1, 40, 40), bool)
     config = RoughConfig()
     span = config.edge_span_mm(Calibration())
     assert 2.0 < span < 18.0             # a steep face across a block, but not a leg
-    kept = coarse_templates(depth, mask, config.coarse_factor, 1, span).weights[0].reshape(6, 6) > 0
-    every = coarse_templates(depth, mask, config.coarse_factor, 1).weights[0].reshape(6, 6) > 0
-    np.testing.assert_array_equal(every[1:-1, 2], True)
-    np.testing.assert_array_equal(kept[:, 2:4], False)
-    np.testing.assert_array_equal(kept[1:-1, [1, 4]], True)   # each surface on its own, in from the outline
+    kept = coarse_templates(depth, mask, config.coarse_factor, 1, span).weights[0].reshape(10, 10) > 0
+    every = coarse_templates(depth, mask, config.coarse_factor, 1).weights[0].reshape(10, 10) > 0
+    assert (kept[:, 4:6].sum() + 0.0) / every.sum() < EDGE_BLOCKS_MAX_SHARE     # (of every block: 16 of 96)
+    np.testing.assert_array_equal(every[1:-1, 4], True)
+    np.testing.assert_array_equal(kept[:, 4:6], False)
+    np.testing.assert_array_equal(kept[1:-1, [3, 6]], True)   # each surface on its own, in from the outline
     # a surface sloping at the steepest the depth check judges is one surface
-    slope = np.tile(np.arange(24.0) * 0.5 * math.tan(math.radians(config.edge_slope_deg - 1.0)), (1, 24, 1))
-    assert (coarse_templates(slope, mask, config.coarse_factor, 1, span).weights[0].reshape(6, 6) > 0)[1:-1].all()
+    slope = np.tile(np.arange(40.0) * 0.5 * math.tan(math.radians(config.edge_slope_deg - 1.0)), (1, 40, 1))
+    assert (coarse_templates(slope, mask, config.coarse_factor, 1, span).weights[0].reshape(10, 10) > 0)[1:-1].all()
+    # a template that is mostly edges (a U-channel standing on end, a plate on its edge: a thin top beside steep
+    # walls) keeps them: compared over the rest, its few flat blocks fit anything flat, and with none left it has no
+    # score (development plate pile scans of seeds 90000, channel pile-0007 of seeds 1400000)
+    steep = np.tile(np.arange(40.0) * 0.5 * math.tan(math.radians(80.0)), (1, 40, 1))
+    np.testing.assert_array_equal(coarse_templates(steep, mask, config.coarse_factor, 1, span).weights[0],
+                                  coarse_templates(steep, mask, config.coarse_factor, 1).weights[0])
+    assert (coarse_templates(steep, mask, config.coarse_factor, 1, span).weights[0] > 0).sum() == 96  # (not corners)
 
 
 def test_pool_by_one_is_the_identity():
