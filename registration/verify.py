@@ -402,13 +402,25 @@ def overhung_outline(heights: np.ndarray, model_heights: np.ndarray, footprint: 
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
                       config: VerifyConfig, edge: np.ndarray | None = None) -> float:
     """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height
-    (`edge`: `edge_heights(model_heights)`, if already at hand)."""
+    (`edge`: `edge_heights(model_heights)`, if already at hand).
+
+    The scan carries the part on where a surface at that height joins the footprint through
+    pixels at that height; one apart from it, across the floor or a shadow, is a neighbour
+    beside it. Brackets standing on their edges, nested one in the other a millimetre or two
+    apart, each had its right pose refused for its neighbours' tops (development bracket
+    seq00-0005 of seeds 1500000: three free brackets at 1.00, carried on 0.28-0.72, no pick).
+    """
     if not footprint.any():
         return 0.0
     inside = compiled.dilate(footprint, config.ring_gap_px)
-    around = compiled.dilate(inside, config.ring_px) & ~inside
+    examined = compiled.dilate(inside, config.ring_px)
+    around = examined & ~inside
     ring = around & np.isfinite(heights)
     if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0
     edge = edge_heights(model_heights) if edge is None else edge
-    return float((np.abs(heights[ring] - edge[ring]) <= config.agree_mm).mean())
+    at_edge = np.zeros(footprint.shape, bool)
+    at_edge[examined] = np.abs(heights[examined] - edge[examined]) <= config.agree_mm   # (False where NaN)
+    labels, n = compiled.label(at_edge | footprint, connectivity=8)
+    joined = compiled.in_labels(labels, np.unique(labels[footprint]), n)
+    return float((ring & at_edge & joined).sum()) / float(ring.sum())

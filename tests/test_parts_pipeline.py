@@ -951,3 +951,19 @@ def test_a_pose_not_sure_that_may_lie_under_something_and_leaves_its_segment_une
     assert not locator.doubtful(not_doubtful) and locator.unless_doubted((not_doubtful, True, unexplained))[1]
     refused = (PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.5, 0), False, -1.0)
     assert locator.unless_doubted(refused) == refused
+
+
+def test_a_bracket_standing_on_its_edge_nested_in_others_is_not_refused_for_its_neighbours_tops(bracket_locator_60deg):
+    # development bracket seq00-0005 of seeds 1500000, simulated here as the benchmark does: three free brackets
+    # standing on their edges, nested one in the other a millimetre or two apart; each one's true pose was refused,
+    # the ring around its outline carrying on at its height over 28-72 % (the neighbours' tops), and the bin was
+    # not emptied. Only a surface that joins the footprint at that height carries the part on.
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 1504000, 5)
+    locator = bracket_locator_60deg
+    state = locator.prepare(scene.scan)
+    free = [r for r in scene.truth["instances"] if r["pickable"]]
+    assert len(free) == 3
+    verdicts = [locator.verdict(state, np.asarray(r["pose"])) for r in free]
+    assert sum(v.accepted for v in verdicts) >= 2
+    assert all(v.confidence > 0.99 for v in verdicts)

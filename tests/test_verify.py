@@ -134,6 +134,23 @@ def test_a_flat_top_laid_flush_into_the_floor_is_rejected_by_its_outline(bolt, m
     assert verdict.confidence > config.min_confidence
 
 
+def test_a_neighbour_at_the_part_s_height_across_a_gap_does_not_carry_it_on(config):
+    # a strip at the model's height, one pixel of floor beyond the ring's gap: a neighbour beside the part (nested
+    # brackets standing on their edges, development bracket seq00-0005 of seeds 1500000); joined to it, a surface
+    # the part carries on over
+    model_heights = np.full((40, 40), np.nan)
+    model_heights[10:30, 10:30] = 18.0
+    footprint = np.isfinite(model_heights)
+    heights = np.full((40, 40), 2.0)
+    heights[footprint] = 18.0
+    beside = heights.copy()
+    beside[8:32, 31:34] = 18.0          # columns 31-33: past column 30, floor, beside the footprint's last column 29
+    assert outline_continued(beside, model_heights, footprint, config) == 0.0
+    joined = beside.copy()
+    joined[8:32, 30] = 18.0             # the floor between them filled at the part's height: one surface
+    assert outline_continued(joined, model_heights, footprint, config) > config.max_continued
+
+
 def test_outline_continued_is_zero_around_a_real_edge(config):
     heights = np.full((40, 40), 10.0)
     model_heights = np.full((40, 40), np.nan)
@@ -241,8 +258,13 @@ def _full_image_verdict(heights, model, pose, calibration, config, camera):
     inside = ndimage.binary_dilation(footprint, iterations=config.ring_gap_px)
     around = ndimage.binary_dilation(inside, iterations=config.ring_px) & ~inside
     ring = around & scanned
+    # carried on: at the edge's height, and joined to the footprint through pixels at that height
+    at_edge = ndimage.binary_dilation(inside, iterations=config.ring_px) & scanned
+    at_edge[at_edge] = np.abs(heights[at_edge] - edge[at_edge]) <= config.agree_mm
+    labels, _ = ndimage.label(at_edge | footprint, structure=np.ones((3, 3)))
+    joined = np.isin(labels, np.unique(labels[footprint]))
     continued = 0.0 if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1) \
-        else float((np.abs(heights[ring] - edge[ring]) <= config.agree_mm).mean())
+        else float((ring & at_edge & joined).sum()) / float(ring.sum())
     n = max(agree + above + below + unexplained, 1)
     return {"confidence": agree / n, "covered": above / n, "violated": below / n, "unexplained": unexplained / n,
             "continued": continued, "measured": float(measured.sum()) / max(int(judged.sum()), 1),
