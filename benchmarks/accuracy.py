@@ -117,9 +117,9 @@ def main(argv=None) -> int:
     # on those of the report at 8c1095f (2026-12-22), 100000 on those of the report at da7ae33, 110000 on those
     # of the report at bf748df (2026-12-22), 120000 on those of the report at 949f2c2, 130000 on those of the
     # report at 354007b (2026-12-24), 140000 on those of the report at 1875550 (2026-12-24, the day's second
-    # session) and 150000 on those of the report at ed7b03f (the day's third; the default, which makes accuracy.md
-    # again). The next fresh ones: 160000 on.
-    parser.add_argument("--seed", type=int, default=150000)
+    # session), 150000 on those of the report at ed7b03f (the day's third) and 160000 on those of the report at
+    # 61067ef (the same session; the default, which makes accuracy.md again). The next fresh ones: 170000 on.
+    parser.add_argument("--seed", type=int, default=160000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")
     parser.add_argument("--verbose", action="store_true", help="print every scan that is not right")

@@ -53,11 +53,12 @@ RIM_MM = 12.0
 # at da7ae33, then its misses read; 1100000, reported on at bf748df, was read from 2026-12-22 and is development now;
 # 1200000, reported on at 949f2c2, was read on 2026-12-24; 1300000 was reported on at 354007b, its misses read
 # after; development now; 1400000 was reported on at 1875550 (2026-12-24) and read on 2026-12-24 (the day's third
-# session): development now; 1500000 was reported on at ed7b03f (that session); 1600000 is the next report's).
+# session): development now; 1500000 was reported on at ed7b03f (that session), then read; 1600000 was reported on
+# at 61067ef (the same session); 1700000 is the next report's).
 # A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 1600000
+REPORT_SEED = 1700000
 
 
 @dataclass(frozen=True)

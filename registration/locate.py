@@ -402,9 +402,9 @@ class Locator:
                 if accepted:
                     break
                 guessed = candidate.guessed(grouping)
-                found, found_accepted, found_score = self.unless_doubted(self.search(
-                    state, candidate, grouping, timer, wider=bool(retry), sure=guessed,
-                    or_explained=grouping is candidate.regrouped))
+                found, found_accepted, found_score = self.search(state, candidate, grouping, timer, wider=bool(retry),
+                                                                 sure=guessed,
+                                                                 or_explained=grouping is candidate.regrouped)
                 result.searches.append(Search(len(result.candidates) - 1, candidate.name_of(grouping),
                                               int(grouping.sum()), found, found_accepted, found_score))
                 # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, a guessed
@@ -602,19 +602,6 @@ class Locator:
         estimate, accepted, score = found
         if sure and accepted and estimate.confidence < self.config.verify.sure_confidence \
                 and not (or_explained and score >= self.config.verify.min_confidence):
-            return estimate, False, score
-        return found
-
-    def unless_doubted(self, found: tuple[PoseEstimate | None, bool, float]) -> tuple[PoseEstimate | None, bool, float]:
-        """`found` (estimate, accepted, score), refused where its pose is not sure (`VerifyConfig.sure_confidence`),
-        may lie under something (`doubtful`) and does not explain its grouping (`explains`): each alone is common in a
-        right pick, the three together are a pose laid over the shadows of a heap. A covered bracket posed 47 mm off,
-        42 % of it over missing data, explaining 36 % of its segment, was picked at 0.81 in a scan with no free part
-        (development bracket crowded-0009 of seeds 1400000, after a change elsewhere in the search); a free bracket
-        posed 20 mm off with its standing leg laid flat, at 0.86 (rim-0001 of the same seeds)."""
-        estimate, accepted, score = found
-        if accepted and estimate.confidence < self.config.verify.sure_confidence and self.doubtful(estimate) \
-                and not self.explains(score):
             return estimate, False, score
         return found
 

@@ -932,27 +932,6 @@ def test_a_free_bracket_with_a_leg_standing_up_is_found_from_its_own_segment():
 
 
 
-def test_a_pose_not_sure_that_may_lie_under_something_and_leaves_its_segment_unexplained_is_refused(channel_locator):
-    # development bracket crowded-0009 of seeds 1400000: a covered bracket posed 47 mm off, 42 % of it over missing
-    # data, explaining 36 % of its segment, was accepted at 0.81, doubtful, and picked in a scan with no free part;
-    # rim-0001 of the same seeds: a free bracket's pose 20 mm off, its standing leg laid flat, at 0.86
-    _, locator = channel_locator
-    verify = locator.config.verify
-    unexplained = verify.min_confidence - 0.44
-
-    def found(confidence, covered, score):
-        return PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, confidence, 0, covered=covered, shadowed=0.040), \
-            True, score
-
-    assert not locator.unless_doubted(found(0.81, 0.019, unexplained))[1]
-    assert locator.unless_doubted(found(verify.sure_confidence, 0.019, unexplained))[1]     # sure
-    assert locator.unless_doubted(found(0.81, 0.019, verify.min_confidence))[1]             # explains its segment
-    not_doubtful = replace(found(0.81, 0.0, unexplained)[0], shadowed=0.0)
-    assert not locator.doubtful(not_doubtful) and locator.unless_doubted((not_doubtful, True, unexplained))[1]
-    refused = (PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.5, 0), False, -1.0)
-    assert locator.unless_doubted(refused) == refused
-
-
 def test_a_bracket_standing_on_its_edge_nested_in_others_is_not_refused_for_its_neighbours_tops(bracket_locator_60deg):
     # development bracket seq00-0005 of seeds 1500000, simulated here as the benchmark does: three free brackets
     # standing on their edges, nested one in the other a millimetre or two apart; each one's true pose was refused,
