@@ -285,9 +285,12 @@ def test_the_part_against_the_wall_is_passed_over_for_a_free_one(bolt, database,
     np.testing.assert_allclose(np.abs(pick.grasp.tool_pose[:3, 0]), [0, 1, 0], atol=0.05)  # across the shank
     wall = result.rejected[0]
     assert np.linalg.norm(wall.pose[:3, 3] - against[:3, 3]) < 0.5
-    # the three grips across the head's flats run into the wall; the shank's approaches come from the side
-    assert re.match(r"no free grasp: pick points 24, 25, 26: the gripper runs into the bin's wall; "
-                    r"\d+ pick points: the approach", wall.no_grasp), wall.no_grasp
+    # the three grips across the head's flats run into the wall (the third, the pose a tenth of a millimetre
+    # farther from it, clears it by less than the margin); the shank's approaches come from the side
+    assert re.match(r"no free grasp: pick points 24, 25(, 26)?: the gripper runs into the bin's wall; "
+                    r"(pick point 26: less than 1 mm clear \([0-9.]+ mm\); )?\d+ pick points: the approach",
+                    wall.no_grasp), wall.no_grasp
+    assert "26" in wall.no_grasp.split("; ")[0] or "pick point 26: less than" in wall.no_grasp
     assert wall.grasp is None
     # alone in the bin: no pick, and the reason kept
     alone = scan_pile(bolt, np.array([against]), SceneConfig(bin=SMALL_BIN, bin_walls=True), rng=6)
