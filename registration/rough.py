@@ -345,25 +345,24 @@ def pool(stack: np.ndarray, mask: np.ndarray, factor: int, share: float = 0.25) 
     """
     if factor == 1:
         return stack, mask
-    *lead, h, w = stack.shape
-    hh, ww = h // factor * factor, w // factor * factor
-    shape = (*lead, hh // factor, factor, ww // factor, factor)
-    blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(shape)
-    blocks = np.moveaxis(blocks, -3, -2).reshape(*lead, hh // factor, ww // factor, factor * factor)
-    count = np.isfinite(blocks).sum(axis=-1)
-    median = nan_median(blocks)
-    valid = count >= share * factor * factor
-    return np.where(valid, median, 0.0), valid
+    return pooled_median(pixel_blocks(stack, mask, factor), share)
 
 
-def block_span(stack: np.ndarray, mask: np.ndarray, factor: int) -> np.ndarray:
-    """How far the valid values of each `factor` x `factor` block (as `pool` makes them) span: NaN for a block of
-    none."""
+def pixel_blocks(stack: np.ndarray, mask: np.ndarray, factor: int) -> np.ndarray:
+    """The `factor` x `factor` blocks of the last two axes, each flattened: (..., h // factor, w // factor,
+    factor ** 2), NaN off `mask`; rows and columns beyond a whole block are dropped."""
     *lead, h, w = stack.shape
     hh, ww = h // factor * factor, w // factor * factor
     blocks = np.where(mask, stack, np.nan)[..., :hh, :ww].reshape(*lead, hh // factor, factor, ww // factor, factor)
-    return np.fmax.reduce(np.fmax.reduce(blocks, axis=-1), axis=-2) - \
-        np.fmin.reduce(np.fmin.reduce(blocks, axis=-1), axis=-2)   # (fmax and fmin skip NaN)
+    return np.moveaxis(blocks, -3, -2).reshape(*lead, hh // factor, ww // factor, factor * factor)
+
+
+def pooled_median(blocks: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """`pool` of `pixel_blocks`: each block's median (0 where not valid), and whether `share` of it is valid."""
+    count = np.isfinite(blocks).sum(axis=-1)
+    median = nan_median(blocks)
+    valid = count >= share * blocks.shape[-1]
+    return np.where(valid, median, 0.0), valid
 
 
 def nan_median(values: np.ndarray) -> np.ndarray:
@@ -563,10 +562,12 @@ def coarse_templates(depth: np.ndarray, mask: np.ndarray, factor: int, edge_px: 
     true template with its leg standing up is 11-25 % edges.
     """
     inner = inner_masks(mask, edge_px)
-    pooled, inner_mask = pool(depth, inner, factor, INNER_BLOCK_SHARE)
+    blocks = pixel_blocks(depth, inner, factor)
+    pooled, inner_mask = pooled_median(blocks, INNER_BLOCK_SHARE)
     if np.isfinite(edge_span_mm):
+        span = np.fmax.reduce(blocks, axis=-1) - np.fmin.reduce(blocks, axis=-1)   # (skipping NaN; NaN if all are)
         with np.errstate(invalid="ignore"):
-            edge = inner_mask & (block_span(depth, inner, factor) > edge_span_mm)
+            edge = inner_mask & (span > edge_span_mm)
         mostly = edge.sum(axis=(-2, -1)) > EDGE_BLOCKS_MAX_SHARE * inner_mask.sum(axis=(-2, -1))
         inner_mask = inner_mask & ~(edge & ~mostly[..., None, None])
     _, outline = pool(depth, mask, factor, OUTLINE_BLOCK_SHARE)
