@@ -70,9 +70,11 @@ HASH_CHUNK_BYTES = 64 * 2**20
 ZIP_LOCAL_HEADER_BYTES = 30
 ZIP_LOCAL_SIGNATURE = b"PK\x03\x04"
 # Bytes per pooled template pixel in registration's search index: [inner; depth; depth^2] and
-# the outline, float32 (see `registration.rough.TemplateStack`); and per template besides.
-SEARCH_BYTES_PER_COARSE_PX = 16
-SEARCH_BYTES_PER_TEMPLATE = 64
+# the outline, float32 (see `registration.rough.TemplateStack`), and at most as many again for the
+# same pixels listed (`registration.rough.SparseTemplates`: an outline pixel's index, an inner
+# one's index, depth and squared depth); and per template besides.
+SEARCH_BYTES_PER_COARSE_PX = 32
+SEARCH_BYTES_PER_TEMPLATE = 80
 # Working memory of one block of the coarse search, at most (see `registration.rough.coarse_search`).
 SEARCH_BLOCK_BYTES_MAX = 256 * 2**20
 # The coarse search pools templates by this factor (registration's `RoughConfig.coarse_factor`).

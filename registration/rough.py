@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -68,20 +69,15 @@ MIN_VARIANCE = 1e-9
 # memory (and SEARCH_BLOCK_BYTES_MAX), at least SEARCH_BLOCK_BYTES_MIN.
 SEARCH_BLOCK_SHARE = 1 / 64
 SEARCH_BLOCK_BYTES_MIN = 16 * 2**20
-# Working bytes per score (template x placement) in `placement_error`: 64-74 measured with tracemalloc
-# (blocks of 500 and 2000 templates at 81 and 169 placements), with a margin.
-BYTES_PER_SCORE = 96
+# Working bytes per score (template x placement) in `placement_error` over shared placements: the float64
+# error (`sparse_placement_error`), with a margin for the argmin over it.
+BYTES_PER_SCORE = 16
 # The search's index and one block may take at most this share of the machine's memory.
 SEARCH_MEMORY_SHARE = 0.5
 # np.nanmedian takes the mean of the two middle values below this axis length (numpy's _nanmedian_small).
 NANMEDIAN_SHORT_AXIS = 600
 # Dense templates expanded at once while the index is built.
 INDEX_CHUNK_BYTES = 32 * 2**20
-# The coarse search scores the depth error of the templates with a placement the outline allows only, where
-# they are fewer than this share of all (copying them costs about as much as scoring the rest), ...
-SCORED_SHARE = 0.75
-# ...judged a little looser than `combined_error` judges them (float32 against float64 sums).
-PLACE_SLACK = 1e-6
 # BLAS sums a small matrix product in another order than a large one: every product of the coarse
 # search is padded to at least this many multiply-adds, so that a template's sums do not depend on
 # the block it is scored in (tests/test_memory.py checks blocks of 1, 7 and all templates).
@@ -206,6 +202,9 @@ class TemplateStack:
         The full masks.
     area : (K,) ndarray
         Pixels of each full mask.
+    sparse : SparseTemplates
+        The same templates as lists of their pixels (made once, when first asked for), which
+        `placement_error` scores over shared placements.
     """
 
     weights: np.ndarray
@@ -213,6 +212,10 @@ class TemplateStack:
     outline: np.ndarray
     area: np.ndarray
     order: np.ndarray | None = None
+
+    @cached_property
+    def sparse(self) -> "SparseTemplates":
+        return SparseTemplates.of(self)
 
     @classmethod
     def of(cls, depth: np.ndarray, mask: np.ndarray, inner: np.ndarray | None = None,
@@ -246,6 +249,46 @@ class TemplateStack:
         weights = self.weights[:, index]
         return TemplateStack(weights, weights[:2], self.outline[index], self.area[index],
                              None if self.order is None else self.order[index])
+
+
+@dataclass(frozen=True)
+class SparseTemplates:
+    """A `TemplateStack`'s templates as lists of the pixels they show (compressed sparse rows).
+
+    A pooled view of a bracket fills a fifth of the square all views share: the matrix
+    products over the whole square added zeros four times in five. Template k's outline
+    pixels are ``outline_pixels[outline_start[k]:outline_start[k + 1]]``, its inner ones
+    ``inner_pixels[inner_start[k]:inner_start[k + 1]]`` with their depths and squared depths,
+    each list in increasing pixel order. The depths are taken about each template's mean (the
+    depth error does not depend on a template's level): summed in float32 as they are, the
+    variance of depths tens of millimetres up, a difference of two sums a thousand times
+    larger than it, kept only three or four digits.
+    """
+
+    outline_start: np.ndarray
+    outline_pixels: np.ndarray
+    inner_start: np.ndarray
+    inner_pixels: np.ndarray
+    inner_depth: np.ndarray
+    inner_depth2: np.ndarray
+
+    @classmethod
+    def of(cls, stack: "TemplateStack") -> "SparseTemplates":
+        k = len(stack)
+        outline_rows, outline_pixels = np.nonzero(stack.outline > 0)
+        inner_rows, inner_pixels = np.nonzero(stack.weights[0] > 0)
+        inner_start = row_starts(inner_rows, k)
+        depth = stack.weights[1][inner_rows, inner_pixels].astype(np.float64)
+        counts = np.diff(inner_start)
+        level = np.add.reduceat(depth, inner_start[:-1][counts > 0]) / counts[counts > 0] if len(depth) else depth
+        depth -= np.repeat(level, counts[counts > 0])
+        return cls(row_starts(outline_rows, k), outline_pixels.astype(np.int32), inner_start,
+                   inner_pixels.astype(np.int32), depth.astype(np.float32), (depth * depth).astype(np.float32))
+
+
+def row_starts(rows: np.ndarray, count: int) -> np.ndarray:
+    """(count + 1,) where each row's entries start in `rows` (sorted), and the end."""
+    return np.searchsorted(rows, np.arange(count + 1)).astype(np.int64)
 
 
 def inner_masks(mask: np.ndarray, edge_px: int) -> np.ndarray:
@@ -1114,42 +1157,115 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     shared placements or (K, S, P). With `robust_mm` (placements of each template's
     own only), the depth error is `truncated_depth_error`.
 
-    The masked sums are matrix products; what is made of them, pixel pair by pixel
-    pair, is one compiled pass (`combined_error`) for the depth error of `masked_ncc`.
-    Over shared placements, the outline is counted first, and the depth error is
-    scored only for templates with a placement it allows (`may_place`), where few
-    have one (a grouping smaller than any view: development bracket scans of seeds
-    600000, where a search in six scored none).
+    Over shared placements (the coarse search), one compiled pass (`sparse_placement_error`)
+    sums over each template's own pixels (`TemplateStack.sparse`), the outline first and
+    the depth error only where the outline allows a placement. Over each template's own
+    placements, the masked sums are matrix products, and what is made of them one
+    compiled pass (`combined_error`). Both do the arithmetic of `masked_ncc`;
+    `numpy_placement_error` is the reference.
 
     Returns
     -------
     (K, S) ndarray, mm
     """
-    sets = np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2)
-    counts = stack.outline @ sets.T if sets.ndim == 2 else np.einsum("kp,ksp->ks", stack.outline, sets)
+    if patches.ndim == 2:
+        return shared_placement_error(stack, patches, valid, candidate, min_coverage, min_iou)
+    counts = np.einsum("kp,ksp->ks", stack.outline,
+                       np.concatenate([valid.astype(np.float32), candidate.astype(np.float32)], axis=-2))
     n_s = patches.shape[-2]
     overlap, shared = counts[:, :n_s], counts[:, n_s:]
-    per_placement_px = candidate.sum(axis=-1).astype(np.float64)      # (S,) shared placements, else (K, S)
-    candidate_px = np.broadcast_to(per_placement_px, overlap.shape)
-    if robust_mm is not None and patches.ndim == 3:
+    candidate_px = candidate.sum(axis=-1).astype(np.float64)      # (K, S)
+    if robust_mm is not None:
         rms = truncated_depth_error(stack, patches, valid, robust_mm)
         union = overlap + candidate_px - shared
         iou = shared / np.maximum(union, 1.0)
         coverage = overlap / np.maximum(stack.area[:, None], 1)
         ok = (coverage >= min_coverage) & (iou > min_iou)
         return np.where(ok, rms / np.maximum(iou, 1e-6), np.inf)
-    if patches.ndim == 2:
-        placeable = np.flatnonzero(may_place(overlap, shared, per_placement_px, stack.area, min_coverage, min_iou))
-        if len(placeable) < SCORED_SHARE * len(stack):
-            # the depth error only of templates with a placement the outline allows (their sums are the same in
-            # any block: `exact_product`); the rest stay infinite
-            error = np.full(overlap.shape, np.inf)
-            if len(placeable):
-                error[placeable] = depth_over_overlap(stack.subset(placeable), patches, valid, overlap[placeable],
-                                                      shared[placeable], candidate_px[placeable], min_coverage,
-                                                      min_iou)
-            return error
     return depth_over_overlap(stack, patches, valid, overlap, shared, candidate_px, min_coverage, min_iou)
+
+
+def shared_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,
+                           min_coverage: float, min_iou: float) -> np.ndarray:
+    """`placement_error` of every template at the same S placements (`patches` etc. (S, P)), by
+    `sparse_placement_error`: the scan centred on its mean as `masked_sums` has it, each set (P, S)."""
+    level = patches[valid].mean() if valid.any() else 0.0
+    s = np.where(valid, patches - level, 0.0).astype(np.float32)
+    sparse = stack.sparse
+    return sparse_placement_error(
+        sparse.outline_start, sparse.outline_pixels, sparse.inner_start, sparse.inner_pixels, sparse.inner_depth,
+        sparse.inner_depth2, stack.area.astype(np.float32), np.ascontiguousarray(valid.T, np.float32),
+        np.ascontiguousarray(candidate.T, np.float32), np.ascontiguousarray(s.T), np.ascontiguousarray((s * s).T),
+        candidate.sum(axis=-1).astype(np.float64), np.float32(min_coverage), float(min_iou), float(MIN_OVERLAP_PX),
+        np.float32(MIN_VARIANCE))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
+def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pixels, inner_depth, inner_depth2,
+                           area, valid, candidate, scan, scan2, candidate_px, min_coverage, min_iou, min_overlap,
+                           min_variance):  # pragma: no cover - compiled
+    """``rms / IoU`` of every template (`SparseTemplates`' lists) at every shared placement (the sets `valid`,
+    `candidate`, `scan`, `scan2` are (P, S), a pixel's placements contiguous): (K, S).
+
+    Template by template, the outline's counts first (overlap, shared), summed over its
+    outline pixels; where they allow no placement the row stays infinite, else the masked
+    sums over its inner pixels, and from them the error, with the arithmetic and precision
+    of `combined_error`. A template's sums run over its own pixels in their order: the
+    same numbers whatever other templates are scored with it.
+    """
+    k_count, m = len(area), valid.shape[1]
+    error = np.full((k_count, m), np.inf)
+    overlap, shared = np.empty(m, np.float32), np.empty(m, np.float32)
+    iou, ok = np.empty(m, np.float64), np.empty(m, np.bool_)
+    n, sum_t, sum_t2 = np.empty(m, np.float32), np.empty(m, np.float32), np.empty(m, np.float32)
+    sum_s, sum_s2, sum_ts = np.empty(m, np.float32), np.empty(m, np.float32), np.empty(m, np.float32)
+    for i in range(k_count):
+        overlap[:] = 0
+        shared[:] = 0
+        for j in range(outline_start[i], outline_start[i + 1]):
+            p = outline_pixels[j]
+            for s in range(m):
+                overlap[s] += valid[p, s]
+                shared[s] += candidate[p, s]
+        floor = area[i] if area[i] > np.float32(1) else np.float32(1)
+        placeable = False
+        for s in range(m):
+            union = (np.float64(overlap[s]) + candidate_px[s]) - np.float64(shared[s])
+            iou[s] = np.float64(shared[s]) / (union if union > 1.0 else 1.0)
+            ok[s] = overlap[s] / floor >= min_coverage and iou[s] > min_iou
+            placeable = placeable or ok[s]
+        if not placeable:
+            continue
+        n[:] = 0
+        sum_t[:] = 0
+        sum_t2[:] = 0
+        sum_s[:] = 0
+        sum_s2[:] = 0
+        sum_ts[:] = 0
+        for j in range(inner_start[i], inner_start[i + 1]):
+            p, t, t2 = inner_pixels[j], inner_depth[j], inner_depth2[j]
+            for s in range(m):
+                seen, x = valid[p, s], scan[p, s]
+                n[s] += seen
+                sum_t[s] += t * seen
+                sum_t2[s] += t2 * seen
+                sum_s[s] += x
+                sum_s2[s] += scan2[p, s]
+                sum_ts[s] += t * x
+        for s in range(m):
+            if not ok[s]:
+                continue
+            count = n[s]
+            cov = sum_ts[s] - sum_t[s] * sum_s[s] / count
+            var_t = sum_t2[s] - sum_t[s] * sum_t[s] / count
+            var_s = sum_s2[s] - sum_s[s] * sum_s[s] / count
+            ncc = cov / np.sqrt(var_t * var_s)
+            spread = var_t + var_s - np.float32(2) * cov
+            rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
+            if not (count < min_overlap or var_t <= min_variance * count or var_s <= min_variance * count
+                    or not np.isfinite(ncc)):
+                error[i, s] = np.float64(rms) / (iou[s] if iou[s] > 1e-6 else 1e-6)
+    return error
 
 
 def depth_over_overlap(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, overlap: np.ndarray,
@@ -1161,32 +1277,6 @@ def depth_over_overlap(stack: TemplateStack, patches: np.ndarray, valid: np.ndar
     return combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, candidate_px,
                           stack.area.astype(np.float32), np.float32(min_coverage), float(min_iou),
                           float(MIN_OVERLAP_PX), np.float32(MIN_VARIANCE))
-
-
-def may_place(overlap: np.ndarray, shared: np.ndarray, candidate_px: np.ndarray, area: np.ndarray,
-              min_coverage: float, min_iou: float) -> np.ndarray:
-    """(K,) bool: templates with a placement whose coverage and IoU `combined_error` may score (a little
-    looser than it, so that none it scores is left out); `overlap`, `shared` are (K, S), `candidate_px` (S,)."""
-    return placeable_rows(overlap, shared, np.asarray(candidate_px, np.float64), area.astype(np.float32),
-                          np.float32(min_coverage * (1 - PLACE_SLACK)), float(min_iou * (1 - PLACE_SLACK)))
-
-
-@njit(cache=True, nogil=True)
-def placeable_rows(overlap, shared, candidate_px, area, min_coverage, min_iou):  # pragma: no cover - compiled
-    """`may_place`'s pass: each row's placements in turn, up to the first that passes (the arithmetic of
-    `combined_error`); numpy's whole (K, S) arrays took 10 ms a search for the nut's 11 436 templates."""
-    k, m = overlap.shape
-    found = np.zeros(k, np.bool_)
-    for i in range(k):
-        floor = area[i] if area[i] > np.float32(1) else np.float32(1)
-        for j in range(m):
-            if overlap[i, j] / floor < min_coverage:
-                continue
-            union = (np.float64(overlap[i, j]) + candidate_px[j]) - np.float64(shared[i, j])
-            if np.float64(shared[i, j]) / (union if union > 1.0 else 1.0) > min_iou:
-                found[i] = True
-                break
-    return found
 
 
 def numpy_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray, candidate: np.ndarray,

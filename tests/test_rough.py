@@ -460,13 +460,11 @@ def test_robust_placement_error_prefers_the_template_that_fits_the_candidate():
     assert error[1, 1] < error[0, 0]
 
 
-# -- the compiled pass of placement_error -----------------------------------------------------------------------------
-@pytest.mark.parametrize("own_placements", [False, True])
-def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
-    """The rankings of the coarse search must not move: every number as numpy computed it, infinities included."""
-    rng = np.random.default_rng(21)
+# -- the compiled passes of placement_error -----------------------------------------------------------------------------
+def _random_placements(seed: int, own_placements: bool = False):
+    rng = np.random.default_rng(seed)
     k, s, shape = 40, 30, (7, 9)
-    depth = rng.normal(4.0, 1.5, (k, *shape))
+    depth = rng.normal(24.0, 1.5, (k, *shape))         # tens of millimetres up, as a part lies in the bin
     mask = rng.random((k, *shape)) < 0.75
     mask[0] = False                                    # no footprint: never a placement
     depth[1] = 3.0                                     # a flat template: masked_ncc's guard
@@ -478,18 +476,56 @@ def test_compiled_placement_error_is_numpys_to_the_bit(own_placements):
     candidate = valid & (rng.random((s, p)) < 0.7)
     if own_placements:
         patches, valid, candidate = (np.broadcast_to(x, (k, s, p)).copy() for x in (patches, valid, candidate))
+    return stack, patches, valid, candidate
+
+
+def _float64_placement_error(stack, patches, valid, candidate, min_coverage, min_iou):
+    """rms / IoU over shared placements with every sum in float64: the numbers both float32 passes approximate."""
+    weights, outline = stack.weights.astype(np.float64), stack.outline.astype(np.float64)
+    seen = valid.astype(np.float64)
+    scan = np.where(valid, patches - patches[valid].mean(), 0.0)
+    n, sum_t, sum_t2 = (w @ seen.T for w in weights)
+    sum_s, sum_s2, sum_ts = weights[0] @ scan.T, weights[0] @ (scan * scan).T, weights[1] @ scan.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.maximum((sum_t2 - sum_t**2 / n) + (sum_s2 - sum_s**2 / n) - 2 * (sum_ts - sum_t * sum_s / n),
+                                 0.0) / n)
+    overlap, shared = outline @ seen.T, outline @ candidate.astype(np.float64).T
+    iou = shared / np.maximum(overlap + candidate.sum(axis=1) - shared, 1.0)
+    return rms / np.maximum(iou, 1e-6)
+
+
+def test_compiled_placement_error_over_each_template_s_own_placements_is_numpys_to_the_bit():
+    """The fine search's rankings must not move: every number as numpy computed it, infinities included."""
+    stack, patches, valid, candidate = _random_placements(21, own_placements=True)
     compiled = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
     reference = numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
-    assert compiled.dtype == reference.dtype and compiled.shape == (k, s)
+    assert compiled.dtype == reference.dtype and compiled.shape == (40, 30)
     assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
-    assert np.isfinite(compiled).sum() > k * s // 4   # most placements are scored
+    assert np.isfinite(compiled).sum() > compiled.size // 4   # most placements are scored
     np.testing.assert_array_equal(compiled, reference)
 
 
-def test_templates_no_placement_allows_get_no_depth_error_and_the_rest_the_same_numbers(monkeypatch):
-    """Where few templates have a placement whose outline the candidate allows, only they are scored, to the bit."""
-    import registration.rough as rough
+def test_the_coarse_search_s_pass_over_template_pixels_scores_what_numpy_does_at_least_as_precisely():
+    """Over shared placements the sums run over each template's own pixels (`sparse_placement_error`), not over
+    the square all templates share: the same placements scored, the same numbers to float32 rounding, and nearer
+    the float64 sums than numpy's float32 products (depths about each template's mean)."""
+    stack, patches, valid, candidate = _random_placements(21)
+    compiled = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
+    reference = numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
+    exact = _float64_placement_error(stack, patches, valid, candidate, 0.4, 0.25)
+    assert compiled.dtype == np.float64 and compiled.shape == (40, 30)
+    np.testing.assert_array_equal(np.isfinite(compiled), np.isfinite(reference))
+    assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
+    scored = np.isfinite(compiled)
+    assert scored.sum() > compiled.size // 4
+    np.testing.assert_allclose(compiled[scored], reference[scored], rtol=1e-3)   # numpy's own float32 error
+    ours, numpys = (np.abs(e[scored] - exact[scored]) / exact[scored] for e in (compiled, reference))
+    assert ours.max() < numpys.max() / 4 and np.median(ours) < np.median(numpys) / 4   # 1e-5 against 1e-4 here
 
+
+def test_a_template_s_coarse_scores_do_not_depend_on_the_templates_scored_with_it():
+    """Only templates with a placement the outline allows get a depth error, and each template's numbers are the
+    same to the bit alone, in a block and among all (the coarse search's blocks rank as all at once)."""
     rng = np.random.default_rng(22)
     k, s, shape = 40, 30, (7, 9)
     depth = rng.normal(4.0, 1.5, (k, *shape))
@@ -501,16 +537,13 @@ def test_templates_no_placement_allows_get_no_depth_error_and_the_rest_the_same_
     patches = 20.0 + rng.normal(0.0, 1.0, (s, p))
     valid = rng.random((s, p)) < 0.9
     candidate = valid & (np.arange(p) % shape[1] < 5)  # the candidate lies on the left only
-    scored = []
-    masked_sums = rough.masked_sums
-    monkeypatch.setattr(rough, "masked_sums", lambda stack, *a: scored.append(len(stack)) or masked_sums(stack, *a))
     error = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
-    assert scored == [10]
     assert np.isfinite(error[:10]).all() and np.isinf(error[10:]).all()
-    np.testing.assert_array_equal(error, numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25))
+    for index in ([3], slice(0, 7), [9, 2, 30, 5]):
+        np.testing.assert_array_equal(placement_error(stack.subset(index), patches, valid, candidate, 0.4,
+                                                      min_iou=0.25), error[index])
     nowhere = np.zeros_like(candidate)                 # a candidate no template can overlap
-    scored.clear()                                     # (the reference's masked_ncc takes masked_sums too)
-    assert np.isinf(placement_error(stack, patches, valid, nowhere, 0.4, min_iou=0.25)).all() and scored == []
+    assert np.isinf(placement_error(stack, patches, valid, nowhere, 0.4, min_iou=0.25)).all()
 
 
 def _footprint_error_in_numpy(pixels, window, placed, shape, min_coverage, robust_mm, min_iou):
