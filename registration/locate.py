@@ -111,6 +111,14 @@ class LocateConfig:
     ambiguity_mm : float
         A turnover the scan does not tell from the pick makes it ambiguous where some vertex
         lies farther than this from where the pick puts it.
+    turnover_min_confidence : float
+        A turnover the scan agrees with less than this before ICP (its depth check's
+        confidence, seated on the scan) is not refined: ICP moves a pose a few millimetres
+        and degrees at most, and the scan refutes the rest of it. Of 1 258 turnovers
+        refined on development seeds 1400000, none the scan agreed with less than 0.74
+        (bracket), 0.88 (channel) or 0.32 (plate: upside down it keeps its outline) was
+        accepted once refined; 350 of the bracket's 720 lay below 0.2, each a refinement
+        (20-25 ms) for nothing.
     shadow_weight : float
         Of two doubtful picks, the one less covered comes first, a shadowed pixel counting
         for this much of a covered one (`Locator.rank`): a free bolt 4.5 % shadowed by the
@@ -147,6 +155,7 @@ class LocateConfig:
     decisive_mm2: float = 2.5
     decisive_share: float = 0.5
     ambiguity_mm: float = 1.0
+    turnover_min_confidence: float = 0.2
     shadow_weight: float = 0.2
     gripper: "Gripper | None" = None
     pick_points: "tuple[PickPoint, ...] | None" = None
@@ -843,7 +852,8 @@ class Locator:
     def turned_over(self, state: ScanState, pose: np.ndarray, verdict) -> list:
         """Every turnover of `pose` (`turnovers`), about the middle of what the scan shows of it (`seen_centre`,
         from its `verdict`) and about the middle of the part, seated on the scan, refined and verified (`settle`):
-        those the scan accepts.
+        those the scan accepts. A turnover the scan mostly refutes before ICP is not refined
+        (`LocateConfig.turnover_min_confidence`).
 
         About the part's middle, a half turn leaves its outline where it is: a plate leaning on
         the rim or standing on its edge, its holes out of the scanner's sight, shows the same
@@ -857,8 +867,15 @@ class Locator:
         centres = [self.seen_centre(state, pose, verdict.agree)]
         if np.linalg.norm(centres[0] - self.middle) > self.config.refine.max_shift_mm / 2:
             centres.append(self.middle)
-        return [found for centre in centres for turn in self.turnovers
-                if (found := self.settle(state, self.seated(state, turned_about(pose, turn, centre))))]
+        accepted = []
+        for centre in centres:
+            for turn in self.turnovers:
+                start = self.seated(state, turned_about(pose, turn, centre))
+                given = self.verdict(state, start)
+                if given.confidence >= self.config.turnover_min_confidence \
+                        and (found := self.settle(state, start, given)) is not None:
+                    accepted.append(found)
+        return accepted
 
     def shows_rather(self, state: ScanState, first: PoseEstimate, second: PoseEstimate) -> bool:
         """Whether the scan shows `second` rather than `first` where the two differ (`told_apart`)."""

@@ -465,6 +465,40 @@ def test_a_bracket_picked_with_its_long_leg_folded_under_is_turned_over_to_the_l
     assert not picked.ambiguous
 
 
+def test_a_turnover_the_scan_refutes_before_icp_is_not_refined_and_the_pick_is_the_same(
+        bracket, bracket_locator_60deg, monkeypatch):
+    # a free bracket, its short leg face up, picked right: of its turnovers, those that put a leg where the scan
+    # shows the floor are refuted as they start, and ICP, which moves a pose a few millimetres, would not bring
+    # them back (of 720 such turnovers of development brackets, 350 below 0.2 were refined, none accepted)
+    locator = bracket_locator_60deg
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("xyz", [-179.0, 60.0, 116.4], degrees=True).as_matrix()
+    truth[:3, 3] = (50.0, 50.0, 40.0)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, truth)
+    segment = verdict.agree
+    starts, refined = [], []
+    seated, refine = locator.seated, locator.refine
+    monkeypatch.setattr(locator, "seated", lambda state, pose: starts.append(seated(state, pose)) or starts[-1])
+    monkeypatch.setattr(locator, "refine", lambda *a: refined.append(a[2]) or refine(*a))
+
+    def picked(min_confidence):
+        starts.clear(), refined.clear()
+        monkeypatch.setattr(locator, "config", replace(locator.config, turnover_min_confidence=min_confidence))
+        estimate = PoseEstimate(truth, truth, 1.0, 1.0, 0.0, verdict.confidence, 0)
+        return locator.turn_over(state, estimate, segment, explanation_score(verdict, segment)), list(starts), \
+            list(refined)
+
+    every, every_start, every_refined = picked(0.0)
+    default, default_start, default_refined = picked(LocateConfig.turnover_min_confidence)
+    refuted = [start for start in default_start if locator.verdict(state, start).confidence < 0.2]
+    assert refuted and len(default_refined) == len(every_refined) - len(refuted)
+    np.testing.assert_array_equal(default.pose, every.pose)
+    assert default.ambiguous == every.ambiguous and mssd(default.pose, truth, bracket.mesh.vertices,
+                                                          bracket.symmetry) < RIGHT_MSSD_MM
+
+
 def test_a_refused_pose_the_scan_mostly_agrees_with_is_turned_over_to_the_pose_it_shows(
         bracket, bracket_locator_60deg):
     # NCC ranks views by the face they show: the best view of a bracket's leg may put its other leg on the wrong
