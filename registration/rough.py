@@ -1161,8 +1161,9 @@ def placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.ndarray
     sums over each template's own pixels (`TemplateStack.sparse`), the outline first and
     the depth error only where the outline allows a placement. Over each template's own
     placements, the masked sums are matrix products, and what is made of them one
-    compiled pass (`combined_error`). Both do the arithmetic of `masked_ncc`;
-    `numpy_placement_error` is the reference.
+    compiled pass (`combined_error`). Both do the arithmetic of `masked_ncc`
+    (`numpy_placement_error` is the reference), the first without its guard against a
+    flat template or patch, whose depth error is defined though its NCC is not.
 
     Returns
     -------
@@ -1196,14 +1197,13 @@ def shared_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.
         sparse.outline_start, sparse.outline_pixels, sparse.inner_start, sparse.inner_pixels, sparse.inner_depth,
         sparse.inner_depth2, stack.area.astype(np.float32), np.ascontiguousarray(valid.T, np.float32),
         np.ascontiguousarray(candidate.T, np.float32), np.ascontiguousarray(s.T), np.ascontiguousarray((s * s).T),
-        candidate.sum(axis=-1).astype(np.float64), np.float32(min_coverage), float(min_iou), float(MIN_OVERLAP_PX),
-        np.float32(MIN_VARIANCE))
+        candidate.sum(axis=-1).astype(np.float64), np.float32(min_coverage), float(min_iou), float(MIN_OVERLAP_PX))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
 def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pixels, inner_depth, inner_depth2,
-                           area, valid, candidate, scan, scan2, candidate_px, min_coverage, min_iou, min_overlap,
-                           min_variance):  # pragma: no cover - compiled
+                           area, valid, candidate, scan, scan2, candidate_px, min_coverage, min_iou,
+                           min_overlap):  # pragma: no cover - compiled
     """``rms / IoU`` of every template (`SparseTemplates`' lists) at every shared placement (the sets `valid`,
     `candidate`, `scan`, `scan2` are (P, S), a pixel's placements contiguous): (K, S).
 
@@ -1212,6 +1212,14 @@ def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pix
     sums over its inner pixels, and from them the error, with the arithmetic and precision
     of `combined_error`. A template's sums run over its own pixels in their order: the
     same numbers whatever other templates are scored with it.
+
+    Unlike `masked_ncc`, a flat template or patch is scored: its depth error is defined
+    (the spread of the other side) though its NCC is not, and the fine search scores it
+    so (`truncated_error`). Guarded as NCC is, a view whose top is level (a bolt standing
+    upright, a washer lying flat) passed only where float32 rounding left its variance
+    above zero: with the depths about their mean it never did, and a standing bolt was
+    picked from the view 5 deg off, 0.63 mm off, not from its own (development
+    M8x16 standing-0002 of seeds 1700000).
     """
     k_count, m = len(area), valid.shape[1]
     error = np.full((k_count, m), np.inf)
@@ -1253,18 +1261,15 @@ def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pix
                 sum_s2[s] += scan2[p, s]
                 sum_ts[s] += t * x
         for s in range(m):
-            if not ok[s]:
-                continue
             count = n[s]
+            if not ok[s] or count < min_overlap:
+                continue
             cov = sum_ts[s] - sum_t[s] * sum_s[s] / count
             var_t = sum_t2[s] - sum_t[s] * sum_t[s] / count
             var_s = sum_s2[s] - sum_s[s] * sum_s[s] / count
-            ncc = cov / np.sqrt(var_t * var_s)
             spread = var_t + var_s - np.float32(2) * cov
             rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
-            if not (count < min_overlap or var_t <= min_variance * count or var_s <= min_variance * count
-                    or not np.isfinite(ncc)):
-                error[i, s] = np.float64(rms) / (iou[s] if iou[s] > 1e-6 else 1e-6)
+            error[i, s] = np.float64(rms) / (iou[s] if iou[s] > 1e-6 else 1e-6)
     return error
 
 

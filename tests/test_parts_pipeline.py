@@ -980,3 +980,20 @@ def test_a_bracket_standing_on_its_edge_nested_in_others_is_not_refused_for_its_
     verdicts = [locator.verdict(state, np.asarray(r["pose"])) for r in free]
     assert sum(v.accepted for v in verdicts) >= 2
     assert all(v.confidence > 0.99 for v in verdicts)
+
+
+def test_a_bolt_standing_upright_is_matched_by_its_own_level_view():
+    # its top (the end of the shank, or the head) is level: the view of an upright bolt is flat, its NCC undefined,
+    # its depth error not. Guarded as NCC is, the coarse search scored it only where float32 rounding left its
+    # variance above zero; with the depths about their mean it never did, and the bolt was picked from the view
+    # 5 deg off, 0.63 mm off (development M8x16 standing-0002 of seeds 1700000)
+    from scanner.parts import bundled_bolt
+
+    bolt = bundled_bolt()
+    scene = benchmark_scene(bolt, "standing", 1763002)
+    database = build_database(bolt.mesh, Calibration(), DatabaseConfig(step_deg=5.0, symmetry=bolt.symmetry),
+                              part_name=bolt.name)
+    pick = Locator(database).locate(scene.scan).picks[0]
+    match = match_pick(pick.pose, pick.rough_pose, scene.truth, database.mesh_vertices, database.mesh_symmetry)
+    assert match.free and match.errors["rough_axis_deg"] < 1.0
+    assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0

@@ -467,7 +467,7 @@ def _random_placements(seed: int, own_placements: bool = False):
     depth = rng.normal(24.0, 1.5, (k, *shape))         # tens of millimetres up, as a part lies in the bin
     mask = rng.random((k, *shape)) < 0.75
     mask[0] = False                                    # no footprint: never a placement
-    depth[1] = 3.0                                     # a flat template: masked_ncc's guard
+    depth[1], mask[1] = 3.0, True                      # a flat template: masked_ncc's guard
     stack = TemplateStack.of(depth, mask, inner_masks(mask, 1))
     p = shape[0] * shape[1]
     patches = 20.0 + rng.normal(0.0, 1.0, (s, p))
@@ -507,13 +507,19 @@ def test_compiled_placement_error_over_each_template_s_own_placements_is_numpys_
 
 def test_the_coarse_search_s_pass_over_template_pixels_scores_what_numpy_does_at_least_as_precisely():
     """Over shared placements the sums run over each template's own pixels (`sparse_placement_error`), not over
-    the square all templates share: the same placements scored, the same numbers to float32 rounding, and nearer
-    the float64 sums than numpy's float32 products (depths about each template's mean)."""
+    the square all templates share: the same placements scored (and a flat template too), the same numbers to
+    float32 rounding, and nearer the float64 sums than numpy's float32 products (depths about each template's
+    mean)."""
     stack, patches, valid, candidate = _random_placements(21)
     compiled = placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
     reference = numpy_placement_error(stack, patches, valid, candidate, 0.4, min_iou=0.25)
     exact = _float64_placement_error(stack, patches, valid, candidate, 0.4, 0.25)
     assert compiled.dtype == np.float64 and compiled.shape == (40, 30)
+    # the flat template (1) is scored, its depth error the spread of the scan, where masked_ncc's guard refuses it
+    assert np.isinf(reference[1]).all() and np.isfinite(compiled[1]).sum() > 10
+    flat = np.isfinite(compiled[1])
+    np.testing.assert_allclose(compiled[1][flat], exact[1][flat], rtol=1e-5)
+    compiled[1], exact[1] = reference[1], reference[1]
     np.testing.assert_array_equal(np.isfinite(compiled), np.isfinite(reference))
     assert np.isinf(compiled[0]).all() and np.isinf(compiled[:, 3]).all()
     scored = np.isfinite(compiled)
