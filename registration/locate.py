@@ -366,11 +366,7 @@ class Locator:
     def __init__(self, database: TemplateDatabase, config: LocateConfig | None = None):
         self.database = database
         self.config = config or LocateConfig.for_database(database)
-        self.index = TemplateIndex.build(database, self.config.rough.coarse_factor,
-                                        memory_limit_bytes=self.config.rough.memory_limit_bytes,
-                                        start_nodes=self.config.rough.tree_start_nodes
-                                        if self.config.rough.search == "tree" else None,
-                                        edge_span_mm=self.config.rough.edge_span_mm(database.calibration))
+        self.index = TemplateIndex.build(database, self.config.rough)
         mesh = database.mesh
         pitch = min(database.calibration.x_pitch_mm, database.calibration.y_pitch_mm)
         self.surface = ModelSurface(mesh, spacing_mm=pitch)

@@ -507,16 +507,20 @@ class TemplateIndex:
     tree: "SearchTree | None" = None
 
     @classmethod
-    def build(cls, database: TemplateDatabase, factor: int, edge_px: int = 1,
-              memory_limit_bytes: int | None = None, start_nodes: int | None = None,
-              edge_span_mm: float = np.inf) -> "TemplateIndex":
-        """Pool and flatten every template; refuse (`DatabaseError`) a database whose index would not fit.
+    def build(cls, database: TemplateDatabase, config: RoughConfig | None = None,
+              edge_px: int = 1) -> "TemplateIndex":
+        """Pool and flatten every template as the search with `config` (default `RoughConfig()`) compares them.
 
-        Blocks whose heights span more than `edge_span_mm` are left out (`coarse_templates`).
-
-        With `start_nodes`, the view tree is made ready for `tree_search` (built if the
-        database has none stored).
+        Pooled by `config.coarse_factor`; blocks on a depth edge inside a template left out
+        (`coarse_templates`, at `RoughConfig.edge_span_mm` of the database's calibration);
+        the view tree made ready where `config.search` is ``"tree"`` (built if the database
+        has none stored). A database whose index would not fit in
+        `config.memory_limit_bytes` is refused (`DatabaseError`).
         """
+        config = config or RoughConfig()
+        factor, memory_limit_bytes = config.coarse_factor, config.memory_limit_bytes
+        edge_span_mm = config.edge_span_mm(database.calibration)
+        start_nodes = config.tree_start_nodes if config.search == "tree" else None
         check_search_memory(database, factor, memory_limit_bytes)
         h, w = database.template_shape
         coarse_shape = (h // factor, w // factor)
@@ -529,6 +533,7 @@ class TemplateIndex:
             outline[first:first + len(depth)] = chunk.outline
             database.templates.release()  # read once: the fine search pages in the few templates it needs
         coarse = TemplateStack(weights, weights[:2], outline, outline.sum(axis=1))
+        coarse.sparse  # the pixel lists the coarse search scores, made with the index rather than by the first search
         tree = None if start_nodes is None else SearchTree.of(database.view_tree(), coarse, start_nodes)
         return cls(database, factor, coarse, coarse_shape, edge_px, view_ids(database),
                    StoredFootprints(database.templates, edge_px), tree)

@@ -16,8 +16,7 @@ from database.render import lowest_z
 from database.store import DatabaseError
 from registration.cli import main
 from registration.locate import LocateConfig, Locator
-from registration.rough import (INNER_BLOCK_SHARE, OUTLINE_BLOCK_SHARE, SearchWindow, TemplateIndex, TemplateStack,
-                                coarse_search, pool, search_reach)
+from registration.rough import RoughConfig, SearchWindow, TemplateIndex, coarse_search, coarse_templates, search_reach
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.parts import Symmetry
@@ -139,12 +138,10 @@ def small_db(bolt):
 
 
 def test_index_built_from_the_compact_store_equals_the_dense_one(small_db):
-    index = TemplateIndex.build(small_db, 4)
+    config = RoughConfig()
+    index = TemplateIndex.build(small_db, config)
     depth, mask = small_db.depth[:], small_db.mask[:]            # the whole database, dense, as before
-    inner = TemplateStack.eroded(depth, mask, 1).weights[0].reshape(mask.shape) > 0
-    pooled, inner_mask = pool(depth, inner, 4, INNER_BLOCK_SHARE)
-    _, outline = pool(depth, mask, 4, OUTLINE_BLOCK_SHARE)
-    dense = TemplateStack.of(pooled, outline, inner_mask & outline)
+    dense = coarse_templates(depth, mask, config.coarse_factor, 1, config.edge_span_mm(small_db.calibration))
     np.testing.assert_array_equal(index.coarse.weights, dense.weights)
     np.testing.assert_array_equal(index.coarse.values, dense.values)
     np.testing.assert_array_equal(index.coarse.outline, dense.outline)
@@ -171,7 +168,7 @@ def test_coarse_search_in_blocks_ranks_exactly_as_all_at_once(bolt, small_db, tu
     from scipy.spatial.transform import Rotation
 
     config = replace(LocateConfig.for_database(small_db).rough, refine_count=30)
-    index = TemplateIndex.build(small_db, config.coarse_factor)
+    index = TemplateIndex.build(small_db, config)
     rotation = Rotation.from_euler("ZX", turn_deg[::-1], degrees=True).as_matrix()
     window, reach = _bolt_window(bolt, small_db, rotation, config)
     results = {size: coarse_search(index, window, reach, replace(config, block_templates=size))

@@ -293,7 +293,7 @@ def database(bolt):
 
 @pytest.fixture(scope="module")
 def index(database):
-    return TemplateIndex.build(database, LocateConfig.for_database(database).rough.coarse_factor)
+    return TemplateIndex.build(database, LocateConfig.for_database(database).rough)
 
 
 def test_template_pose_places_the_origin_over_the_peak(database):
@@ -379,7 +379,7 @@ def test_tree_search_descends_to_the_right_template(bolt, database, x_deg, z_deg
     """The view tree's descent finds, on a clean scan of a bolt at a grid pose, a template the exhaustive search
     ranks first, for a small share of its work (the tree's first level and a few branches)."""
     config = replace(LocateConfig.for_database(database).rough, search="tree", tree_start_nodes=16)
-    index = TemplateIndex.build(database, config.coarse_factor, start_nodes=config.tree_start_nodes)
+    index = TemplateIndex.build(database, config)
     assert 16 <= len(index.tree.first) < len(database) / 4
     k = _grid_rotation(database, x_deg, z_deg)
     _, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
@@ -389,7 +389,10 @@ def test_tree_search_descends_to_the_right_template(bolt, database, x_deg, z_deg
     exhaustive, exhaustive_corners = coarse_search(index, window, reach, config)
     assert ranked[0] == exhaustive[0]
     np.testing.assert_array_equal(corners[0], exhaustive_corners[0])
-    assert rotation_error_deg(database.rotations[ranked[0]], database.rotations[k], database.symmetry) <= 10.0 + 1e-6
+    # (the coarse level, its depth edges left out as the locator's index has them, ranks first a neighbour on the
+    # grid: within a diagonal step of the 10 deg grid; the fine search picks among the best of it)
+    assert rotation_error_deg(database.rotations[ranked[0]], database.rotations[k], database.symmetry) \
+        <= math.sqrt(2) * 10.0 + 1e-6
     assert (corners % f == 0).all() and len(ranked) <= config.refine_count
 
 
