@@ -435,6 +435,16 @@ def test_a_bracket_turned_over_about_the_leg_it_shows_lands_on_that_leg(bracket,
     assert mssd(placed, pose, bracket.mesh.vertices, bracket.symmetry) > 15.0   # another pose, not the same one
 
 
+def bracket_short_leg_up(bracket, locator: Locator):
+    """A lone bracket, its short leg face up on a slope and its long leg running on down it in view: its pose, and
+    the scan of it as `locator` prepares it."""
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("xyz", [-179.0, 60.0, 116.4], degrees=True).as_matrix()
+    truth[:3, 3] = (50.0, 50.0, 40.0)
+    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
+    return truth, locator.prepare(scene.scan)
+
+
 def test_a_bracket_picked_with_its_long_leg_folded_under_is_turned_over_to_the_leg_the_scan_shows(
         bracket, bracket_locator_60deg):
     # its short leg face up on a slope, its long leg running on down the slope in view: offered with the long leg
@@ -446,11 +456,7 @@ def test_a_bracket_picked_with_its_long_leg_folded_under_is_turned_over_to_the_l
     from registration.pose import PoseEstimate
 
     locator = bracket_locator_60deg
-    truth = np.eye(4)
-    truth[:3, :3] = Rotation.from_euler("xyz", [-179.0, 60.0, 116.4], degrees=True).as_matrix()
-    truth[:3, 3] = (50.0, 50.0, 40.0)
-    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
-    state = locator.prepare(scene.scan)
+    truth, state = bracket_short_leg_up(bracket, locator)
     vertices = np.asarray(bracket.mesh.vertices)
     sheet = 2.0   # the zoo bracket's: the short leg spans x from the model's least x to it, and z above the long leg
     short_leg_middle = np.array([vertices[:, 0].min() + sheet / 2, 0.0,
@@ -471,11 +477,7 @@ def test_a_turnover_the_scan_refutes_before_icp_is_not_refined_and_the_pick_is_t
     # shows the floor are refuted as they start, and ICP, which moves a pose a few millimetres, would not bring
     # them back (of 720 such turnovers of development brackets, 350 below 0.2 were refined, none accepted)
     locator = bracket_locator_60deg
-    truth = np.eye(4)
-    truth[:3, :3] = Rotation.from_euler("xyz", [-179.0, 60.0, 116.4], degrees=True).as_matrix()
-    truth[:3, 3] = (50.0, 50.0, 40.0)
-    scene = scan_pile(bracket, truth[None], SceneConfig(bin=SMALL_BIN), np.random.default_rng(8), name="bracket")
-    state = locator.prepare(scene.scan)
+    truth, state = bracket_short_leg_up(bracket, locator)
     verdict = locator.verdict(state, truth)
     segment = verdict.agree
     starts, refined = [], []
