@@ -14,10 +14,10 @@ counts too. The masked sums behind NCC give the depth error as well.
 The search is coarse to fine, and only where the candidate can be:
 
 1. `coarse_search`: every template, pooled by `coarse_factor`, at every shift that
-   keeps its centre within `search_mm` of the candidate's centre, in a few matrix
-   products over a block of templates and every shift at once; the blocks are as
-   large as a share of the machine's memory allows, and give the same answer
-   whatever their size (`exact_product`). Or, as an option (``search="tree"``, not the
+   keeps its centre within `search_mm` of the candidate's centre, in one compiled pass
+   over each template's own pixels (`SparseTemplates`) and every shift at once, a block
+   of templates at a time; a template's numbers are the same whatever block it is
+   scored in. Or, as an option (``search="tree"``, not the
    default: see `RoughConfig`), `tree_search` descends the database's tree of views
    (`database.tree`, after Ulrich, Wiedemann & Steger 2012): the nodes of its first wide
    level, each shown by one template, at every other shift; the best branches, and those
@@ -78,9 +78,9 @@ SEARCH_MEMORY_SHARE = 0.5
 NANMEDIAN_SHORT_AXIS = 600
 # Dense templates expanded at once while the index is built.
 INDEX_CHUNK_BYTES = 32 * 2**20
-# BLAS sums a small matrix product in another order than a large one: every product of the coarse
-# search is padded to at least this many multiply-adds, so that a template's sums do not depend on
-# the block it is scored in (tests/test_memory.py checks blocks of 1, 7 and all templates).
+# BLAS sums a small matrix product in another order than a large one: every product of `masked_sums`
+# (masked_ncc, and numpy_placement_error, the coarse search's reference) is padded to at least this many
+# multiply-adds, so that a template's sums do not depend on how many templates are scored with it.
 EXACT_PRODUCT_MIN_WORK = 8_000_000
 
 
