@@ -71,8 +71,8 @@ ZIP_LOCAL_HEADER_BYTES = 30
 ZIP_LOCAL_SIGNATURE = b"PK\x03\x04"
 # Bytes per pooled template pixel in registration's search index: [inner; depth; depth^2] and
 # the outline, float32 (see `registration.rough.TemplateStack`), and at most as many again for the
-# same pixels listed (`registration.rough.SparseTemplates`: an outline pixel's index, an inner
-# one's index, depth and squared depth); and per template besides.
+# same pixels listed (`registration.rough.SparseTemplates`: an inner pixel's index, depth and squared
+# depth, and both masks a bit a pixel); and per template besides.
 SEARCH_BYTES_PER_COARSE_PX = 32
 SEARCH_BYTES_PER_TEMPLATE = 80
 # Working memory of one block of the coarse search, at most (see `registration.rough.coarse_search`).

@@ -48,6 +48,7 @@ from scipy import ndimage
 from database.store import (SEARCH_BLOCK_BYTES_MAX, CompactTemplates, DatabaseError, TemplateDatabase, format_bytes,
                             machine_memory_bytes)
 from scanner.calibration import Calibration
+from scanner.compiled import pack_bits, popcount
 
 # Share of a pooled template block that must lie inside the template's inner mask, or outline.
 INNER_BLOCK_SHARE = 0.75
@@ -256,34 +257,34 @@ class SparseTemplates:
     """A `TemplateStack`'s templates as lists of the pixels they show (compressed sparse rows).
 
     A pooled view of a bracket fills a fifth of the square all views share: the matrix
-    products over the whole square added zeros four times in five. Template k's outline
-    pixels are ``outline_pixels[outline_start[k]:outline_start[k + 1]]``, its inner ones
-    ``inner_pixels[inner_start[k]:inner_start[k + 1]]`` with their depths and squared depths,
-    each list in increasing pixel order. The depths are taken about each template's mean (the
+    products over the whole square added zeros four times in five. Template k's inner
+    pixels are ``inner_pixels[inner_start[k]:inner_start[k + 1]]``, in increasing order,
+    with their depths and squared depths; its outline and inner masks are also packed 64
+    pixels to a word (``outline_bits[k]``, ``inner_bits[k]``: `scanner.compiled.pack_bits`),
+    for the pixel counts. The depths are taken about each template's mean (the
     depth error does not depend on a template's level): summed in float32 as they are, the
     variance of depths tens of millimetres up, a difference of two sums a thousand times
     larger than it, kept only three or four digits.
     """
 
-    outline_start: np.ndarray
-    outline_pixels: np.ndarray
     inner_start: np.ndarray
     inner_pixels: np.ndarray
     inner_depth: np.ndarray
     inner_depth2: np.ndarray
+    outline_bits: np.ndarray
+    inner_bits: np.ndarray
 
     @classmethod
     def of(cls, stack: "TemplateStack") -> "SparseTemplates":
-        k = len(stack)
-        outline_rows, outline_pixels = np.nonzero(stack.outline > 0)
-        inner_rows, inner_pixels = np.nonzero(stack.weights[0] > 0)
-        inner_start = row_starts(inner_rows, k)
+        outline, inner = stack.outline > 0, stack.weights[0] > 0
+        inner_rows, inner_pixels = np.nonzero(inner)
+        inner_start = row_starts(inner_rows, len(stack))
         depth = stack.weights[1][inner_rows, inner_pixels].astype(np.float64)
         counts = np.diff(inner_start)
         level = np.add.reduceat(depth, inner_start[:-1][counts > 0]) / counts[counts > 0] if len(depth) else depth
         depth -= np.repeat(level, counts[counts > 0])
-        return cls(row_starts(outline_rows, k), outline_pixels.astype(np.int32), inner_start,
-                   inner_pixels.astype(np.int32), depth.astype(np.float32), (depth * depth).astype(np.float32))
+        return cls(inner_start, inner_pixels.astype(np.int32), depth.astype(np.float32),
+                   (depth * depth).astype(np.float32), pack_bits(outline), pack_bits(inner))
 
 
 def row_starts(rows: np.ndarray, count: int) -> np.ndarray:
@@ -1199,24 +1200,26 @@ def shared_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.
     s = np.where(valid, patches - level, 0.0).astype(np.float32)
     sparse = stack.sparse
     return sparse_placement_error(
-        sparse.outline_start, sparse.outline_pixels, sparse.inner_start, sparse.inner_pixels, sparse.inner_depth,
-        sparse.inner_depth2, stack.area.astype(np.float32), np.ascontiguousarray(valid.T, np.float32),
-        np.ascontiguousarray(candidate.T, np.float32), np.ascontiguousarray(s.T), np.ascontiguousarray((s * s).T),
+        sparse.inner_start, sparse.inner_pixels, sparse.inner_depth, sparse.inner_depth2, sparse.outline_bits,
+        sparse.inner_bits, stack.area.astype(np.float32), pack_bits(valid), pack_bits(candidate),
+        np.ascontiguousarray(valid.T, np.float32), np.ascontiguousarray(s.T), np.ascontiguousarray((s * s).T),
         candidate.sum(axis=-1).astype(np.float64), np.float32(min_coverage), float(min_iou), float(MIN_OVERLAP_PX))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
-def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pixels, inner_depth, inner_depth2,
-                           area, valid, candidate, scan, scan2, candidate_px, min_coverage, min_iou,
+def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2, outline_bits, inner_bits, area,
+                           valid_bits, candidate_bits, valid, scan, scan2, candidate_px, min_coverage, min_iou,
                            min_overlap):  # pragma: no cover - compiled
-    """``rms / IoU`` of every template (`SparseTemplates`' lists) at every shared placement (the sets `valid`,
-    `candidate`, `scan`, `scan2` are (P, S), a pixel's placements contiguous): (K, S).
+    """``rms / IoU`` of every template (`SparseTemplates`) at every shared placement: (K, S). The placements'
+    masks packed (`valid_bits`, `candidate_bits`: (S, words)), and their sets `valid`, `scan`, `scan2` (P, S), a
+    pixel's placements contiguous.
 
-    Template by template, the outline's counts first (overlap, shared), summed over its
-    outline pixels; where they allow no placement the row stays infinite, else the masked
-    sums over its inner pixels, and from them the error, with the arithmetic and precision
-    of `combined_error`. A template's sums run over its own pixels in their order: the
-    same numbers whatever other templates are scored with it.
+    Template by template, the outline's counts first (overlap, shared: the bits its outline
+    and the placement's pixels share); where they allow no placement the row stays
+    infinite, else the masked sums over its inner pixels, and from them the error, with the
+    arithmetic and precision of `combined_error` (a count is exact in float32 however it is
+    made). A template's sums run over its own pixels in their order: the same numbers
+    whatever other templates are scored with it.
 
     Unlike `masked_ncc`, a flat template or patch is scored: its depth error is defined
     (the spread of the other side) though its NCC is not, and the fine search scores it
@@ -1226,30 +1229,25 @@ def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pix
     picked from the view 5 deg off, 0.63 mm off, not from its own (development
     M8x16 standing-0002 of seeds 1700000).
     """
-    k_count, m = len(area), valid.shape[1]
+    k_count, m, words = len(area), valid.shape[1], valid_bits.shape[1]
     error = np.full((k_count, m), np.inf)
-    overlap, shared = np.empty(m, np.float32), np.empty(m, np.float32)
     iou, ok = np.empty(m, np.float64), np.empty(m, np.bool_)
-    n, sum_t, sum_t2 = np.empty(m, np.float32), np.empty(m, np.float32), np.empty(m, np.float32)
+    sum_t, sum_t2 = np.empty(m, np.float32), np.empty(m, np.float32)
     sum_s, sum_s2, sum_ts = np.empty(m, np.float32), np.empty(m, np.float32), np.empty(m, np.float32)
     for i in range(k_count):
-        overlap[:] = 0
-        shared[:] = 0
-        for j in range(outline_start[i], outline_start[i + 1]):
-            p = outline_pixels[j]
-            for s in range(m):
-                overlap[s] += valid[p, s]
-                shared[s] += candidate[p, s]
         floor = area[i] if area[i] > np.float32(1) else np.float32(1)
         placeable = False
         for s in range(m):
-            union = (np.float64(overlap[s]) + candidate_px[s]) - np.float64(shared[s])
-            iou[s] = np.float64(shared[s]) / (union if union > 1.0 else 1.0)
-            ok[s] = overlap[s] / floor >= min_coverage and iou[s] > min_iou
+            overlap, shared = 0, 0
+            for w in range(words):
+                overlap += popcount(outline_bits[i, w] & valid_bits[s, w])
+                shared += popcount(outline_bits[i, w] & candidate_bits[s, w])
+            union = (np.float64(overlap) + candidate_px[s]) - np.float64(shared)
+            iou[s] = np.float64(shared) / (union if union > 1.0 else 1.0)
+            ok[s] = np.float32(overlap) / floor >= min_coverage and iou[s] > min_iou
             placeable = placeable or ok[s]
         if not placeable:
             continue
-        n[:] = 0
         sum_t[:] = 0
         sum_t2[:] = 0
         sum_s[:] = 0
@@ -1259,15 +1257,19 @@ def sparse_placement_error(outline_start, outline_pixels, inner_start, inner_pix
             p, t, t2 = inner_pixels[j], inner_depth[j], inner_depth2[j]
             for s in range(m):
                 seen, x = valid[p, s], scan[p, s]
-                n[s] += seen
                 sum_t[s] += t * seen
                 sum_t2[s] += t2 * seen
                 sum_s[s] += x
                 sum_s2[s] += scan2[p, s]
                 sum_ts[s] += t * x
         for s in range(m):
-            count = n[s]
-            if not ok[s] or count < min_overlap:
+            if not ok[s]:
+                continue
+            compared = 0
+            for w in range(words):
+                compared += popcount(inner_bits[i, w] & valid_bits[s, w])
+            count = np.float32(compared)
+            if count < min_overlap:
                 continue
             cov = sum_ts[s] - sum_t[s] * sum_s[s] / count
             var_t = sum_t2[s] - sum_t[s] * sum_t[s] / count

@@ -17,13 +17,16 @@ code was written against, so that results are the same to the pixel:
 Where no OpenCV call fits, numba compiles the loop: labelling a height map by the
 height steps between neighbours rather than a mask (`label_continuous`), and following
 lines of sight up a column until something blocks them (`blocked_along_columns`).
+Masks packed 64 pixels to a word (`pack_bits`) are counted with the processor's
+population count (`popcount`, LLVM's ``ctpop``) in compiled loops.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 SQUARE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
@@ -239,3 +242,24 @@ def blocked_along_columns(field: np.ndarray, z: np.ndarray, rise: float, margin:
     """
     return _blocked_kernel(np.ascontiguousarray(field, dtype=np.float64), np.ascontiguousarray(z, dtype=np.float64),
                            float(rise), float(margin), int(steps), bool(toward_larger_rows))
+
+
+def pack_bits(masks: np.ndarray) -> np.ndarray:
+    """(N, P) bool masks as (N, ceil(P / 64)) uint64 words, pixel p in bit p % 64 of word p // 64."""
+    masks = np.asarray(masks, dtype=bool)
+    n, p = masks.shape
+    words = -(-p // 64)
+    packed = np.zeros((n, 8 * words), np.uint8)
+    packed[:, :-(-p // 8)] = np.packbits(masks, axis=1, bitorder="little")
+    return packed.view("<u8")
+
+
+@intrinsic
+def popcount(typingctx, word):  # pragma: no cover - compiled
+    """The bits set in a uint64 word, in compiled code (LLVM's ``ctpop``: one instruction where the processor has it)."""
+    signature = types.uint64(types.uint64)
+
+    def codegen(context, builder, sig, args):
+        return builder.ctpop(args[0])
+
+    return signature, codegen

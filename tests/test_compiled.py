@@ -164,3 +164,28 @@ def test_in_labels_is_isin():
     labels = rng.integers(0, 7, (15, 20))
     for chosen in ([], [3], [1, 5, 6], [2, 40]):
         np.testing.assert_array_equal(compiled.in_labels(labels, chosen), np.isin(labels, chosen))
+
+
+def test_packed_masks_count_the_pixels_they_share():
+    """pack_bits puts pixel p in bit p % 64 of word p // 64; popcount of two packed masks ANDed is the pixels both
+    hold, for any width (here 130 pixels: three words, the last one part full)."""
+    from numba import njit
+
+    from scanner.compiled import pack_bits, popcount
+
+    @njit
+    def shared_pixels(a, b):
+        out = np.zeros((a.shape[0], b.shape[0]), np.int64)
+        for i in range(a.shape[0]):
+            for j in range(b.shape[0]):
+                for w in range(a.shape[1]):
+                    out[i, j] += popcount(a[i, w] & b[j, w])
+        return out
+
+    rng = np.random.default_rng(7)
+    first, second = rng.random((6, 130)) < 0.4, rng.random((5, 130)) < 0.6
+    packed = pack_bits(first)
+    assert packed.dtype == np.uint64 and packed.shape == (6, 3)
+    unpacked = np.unpackbits(packed.view(np.uint8), axis=1, bitorder="little")[:, :130].astype(bool)
+    np.testing.assert_array_equal(unpacked, first)
+    np.testing.assert_array_equal(shared_pixels(packed, pack_bits(second)), first.astype(int) @ second.T.astype(int))
