@@ -277,19 +277,12 @@ class SparseTemplates:
     @classmethod
     def of(cls, stack: "TemplateStack") -> "SparseTemplates":
         outline, inner = stack.outline > 0, stack.weights[0] > 0
-        inner_rows, inner_pixels = np.nonzero(inner)
-        inner_start = row_starts(inner_rows, len(stack))
-        depth = stack.weights[1][inner_rows, inner_pixels].astype(np.float64)
-        counts = np.diff(inner_start)
-        level = np.add.reduceat(depth, inner_start[:-1][counts > 0]) / counts[counts > 0] if len(depth) else depth
-        depth -= np.repeat(level, counts[counts > 0])
-        return cls(inner_start, inner_pixels.astype(np.int32), depth.astype(np.float32),
+        rows, inner_pixels = np.nonzero(inner)                    # row-major: each template's pixels in turn
+        counts = np.bincount(rows, minlength=len(stack))
+        depth = stack.weights[1][rows, inner_pixels].astype(np.float64)
+        depth -= (np.bincount(rows, weights=depth, minlength=len(stack)) / np.maximum(counts, 1))[rows]
+        return cls(np.concatenate([[0], np.cumsum(counts)]), inner_pixels.astype(np.int32), depth.astype(np.float32),
                    (depth * depth).astype(np.float32), pack_bits(outline), pack_bits(inner))
-
-
-def row_starts(rows: np.ndarray, count: int) -> np.ndarray:
-    """(count + 1,) where each row's entries start in `rows` (sorted), and the end."""
-    return np.searchsorted(rows, np.arange(count + 1)).astype(np.int64)
 
 
 def inner_masks(mask: np.ndarray, edge_px: int) -> np.ndarray:
@@ -1206,6 +1199,26 @@ def shared_placement_error(stack: TemplateStack, patches: np.ndarray, valid: np.
         candidate.sum(axis=-1).astype(np.float64), np.float32(min_coverage), float(min_iou), float(MIN_OVERLAP_PX))
 
 
+@njit(cache=True, inline="always")
+def masked_moments(count, sum_t, sum_t2, sum_s, sum_s2, sum_ts):  # pragma: no cover - compiled
+    """From the masked sums over `count` pixels (float32): the covariance of template and scan, their variances,
+    and the depth error (rms of their difference once the best offset is taken out), as `masked_ncc` makes them."""
+    cov = sum_ts - sum_t * sum_s / count
+    var_t = sum_t2 - sum_t * sum_t / count
+    var_s = sum_s2 - sum_s * sum_s / count
+    spread = var_t + var_s - np.float32(2) * cov
+    rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
+    return cov, var_t, var_s, rms
+
+
+@njit(cache=True, inline="always")
+def overlap_iou(overlap, candidate_px, shared):  # pragma: no cover - compiled
+    """Intersection over union of a template's footprint where the scan has data (`overlap` pixels) and the
+    candidate (`candidate_px`), `shared` of them in both; float64, as `placement_error` has it with numpy."""
+    union = (np.float64(overlap) + candidate_px) - np.float64(shared)
+    return np.float64(shared) / (union if union > 1.0 else 1.0)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
 def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2, outline_bits, inner_bits, area,
                            valid_bits, candidate_bits, valid, scan, scan2, candidate_px, min_coverage, min_iou,
@@ -1242,8 +1255,7 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
             for w in range(words):
                 overlap += popcount(outline_bits[i, w] & valid_bits[s, w])
                 shared += popcount(outline_bits[i, w] & candidate_bits[s, w])
-            union = (np.float64(overlap) + candidate_px[s]) - np.float64(shared)
-            iou[s] = np.float64(shared) / (union if union > 1.0 else 1.0)
+            iou[s] = overlap_iou(overlap, candidate_px[s], shared)
             ok[s] = np.float32(overlap) / floor >= min_coverage and iou[s] > min_iou
             placeable = placeable or ok[s]
         if not placeable:
@@ -1271,11 +1283,7 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
             count = np.float32(compared)
             if count < min_overlap:
                 continue
-            cov = sum_ts[s] - sum_t[s] * sum_s[s] / count
-            var_t = sum_t2[s] - sum_t[s] * sum_t[s] / count
-            var_s = sum_s2[s] - sum_s[s] * sum_s[s] / count
-            spread = var_t + var_s - np.float32(2) * cov
-            rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
+            rms = masked_moments(count, sum_t[s], sum_t2[s], sum_s[s], sum_s2[s], sum_ts[s])[3]
             error[i, s] = np.float64(rms) / (iou[s] if iou[s] > 1e-6 else 1e-6)
     return error
 
@@ -1347,16 +1355,12 @@ def combined_error(n, sum_t, sum_t2, sum_s, sum_s2, sum_ts, overlap, shared, can
         floor = area[i] if area[i] > np.float32(1) else np.float32(1)
         for j in range(m):
             count = n[i, j]
-            cov = sum_ts[i, j] - sum_t[i, j] * sum_s[i, j] / count
-            var_t = sum_t2[i, j] - sum_t[i, j] * sum_t[i, j] / count
-            var_s = sum_s2[i, j] - sum_s[i, j] * sum_s[i, j] / count
+            cov, var_t, var_s, rms = masked_moments(count, sum_t[i, j], sum_t2[i, j], sum_s[i, j], sum_s2[i, j],
+                                                    sum_ts[i, j])
             ncc = cov / np.sqrt(var_t * var_s)
-            spread = var_t + var_s - np.float32(2) * cov
-            rms = np.sqrt((spread if spread > np.float32(0) else np.float32(0)) / count)
             bad = (count < min_overlap or var_t <= min_variance * count or var_s <= min_variance * count
                    or not np.isfinite(ncc))
-            union = (np.float64(overlap[i, j]) + candidate_px[i, j]) - np.float64(shared[i, j])
-            iou = np.float64(shared[i, j]) / (union if union > 1.0 else 1.0)
+            iou = overlap_iou(overlap[i, j], candidate_px[i, j], shared[i, j])
             coverage = overlap[i, j] / floor
             if bad or not (coverage >= min_coverage and iou > min_iou):
                 error[i, j] = np.inf
