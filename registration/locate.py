@@ -73,6 +73,16 @@ class LocateConfig:
         true views some 20-50th at the coarse level, behind views of a flat side that fit
         its web alone. A pose found so is a pick only where the scan agrees with it surely
         (`Locator.search`).
+    piece_top_k : int
+        ...and where the grouping is a piece (`Candidate.pieces`: one face of a part, often),
+        this many of their distinct best are refined (`RoughConfig.top_k` elsewhere). Many
+        views fit one face, each over part of it: a bracket's long leg, tilted, its short leg
+        standing nearly on edge beside it, fits best the views that leave the short leg out
+        (hidden under the long one), and the views nearest the truth score worse for the
+        standing leg a few degrees off (development bracket crowded-0003 of seeds 1800000:
+        the six distinct best of the 64, 96-177 deg off, all refused; the nearest to the
+        truth came tenth and, refined, landed 0.6 mm from it at 0.98: the only free bracket).
+        Each costs a refinement of a search that failed so far.
     max_picks : int
         Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
         does not end the search: a free part further down comes first if there is one.
@@ -143,6 +153,7 @@ class LocateConfig:
     max_candidates: int = 6
     doubt_candidates: int = 2
     retry_refine_count: int = 64
+    piece_top_k: int = 12
     max_picks: int = 1
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
@@ -583,7 +594,8 @@ class Locator:
         unexplained = found[1] and not self.explains(found[2])
         if (wider and not found[1]) or unexplained:
             with timer("ncc"):
-                more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking) if h.template not in tried]
+                more = [h for h in self.rough(state, grouping, wider=True, ranking=ranking,
+                                              piece=candidate.is_piece(grouping)) if h.template not in tried]
             with timer("icp"):
                 other = self.surely(self.refine_and_verify(state, candidate, more, grouping, explaining_more_than=(
                     found[2] if unexplained else None)), sure or not found[1], or_explained)
@@ -611,23 +623,26 @@ class Locator:
         return found
 
     def rough(self, state: ScanState, grouping: np.ndarray, exhaustive: bool = False,
-              wider: bool = False, ranking=None) -> list[Hypothesis]:
-        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked; from
-        `ranking`, the coarse search's, if made already: `coarse_ranking`)."""
+              wider: bool = False, ranking=None, piece: bool = False) -> list[Hypothesis]:
+        """NCC rough poses of the candidate pixels `grouping` (by the exhaustive search, or wider, if asked, of a
+        piece if `piece`; from `ranking`, the coarse search's, if made already: `coarse_ranking`)."""
         return rough_poses(state.heights, state.searchable(), grouping, self.index, state.calibration,
-                           self.rough_config(exhaustive, wider), distance=self.rotation_distance, ranking=ranking)
+                           self.rough_config(exhaustive, wider, piece), distance=self.rotation_distance,
+                           ranking=ranking)
 
     def ranking(self, state: ScanState, grouping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The exhaustive coarse search's ranking of `grouping`, long enough for the wider search too."""
         return coarse_ranking(state.heights, state.searchable(), grouping, self.index, state.calibration,
                               self.rough_config(wider=True))
 
-    def rough_config(self, exhaustive: bool = False, wider: bool = False) -> RoughConfig:
-        """The NCC search's settings: for the exhaustive search, or re-scoring `retry_refine_count` templates, if
-        asked."""
+    def rough_config(self, exhaustive: bool = False, wider: bool = False, piece: bool = False) -> RoughConfig:
+        """The NCC search's settings: for the exhaustive search, or re-scoring `retry_refine_count` templates (and
+        refining `piece_top_k` hypotheses of a piece), if asked."""
         config = replace(self.config.rough, search="exhaustive") if exhaustive else self.config.rough
         if wider:
             config = replace(config, refine_count=max(config.refine_count, self.config.retry_refine_count))
+            if piece:
+                config = replace(config, top_k=max(config.top_k, self.config.piece_top_k))
         return config
 
     def refine_and_verify(self, state: ScanState, candidate: Candidate, hypotheses: list[Hypothesis],

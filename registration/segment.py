@@ -191,6 +191,10 @@ class Candidate:
         off, accepted at 0.87)."""
         return self.algorithm == 0 or not self.made(grouping)
 
+    def is_piece(self, grouping: np.ndarray) -> bool:
+        """Whether `grouping` is one of the `pieces` (made already: a grouping that is one was asked for them)."""
+        return "pieces" in self.__dict__ and any(grouping is piece for piece in self.pieces)
+
     def made(self, grouping: np.ndarray) -> bool:
         """Whether `grouping` is one the algorithms made: `mask` or `alternative`."""
         return grouping is self.mask or grouping is self.alternative

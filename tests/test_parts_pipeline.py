@@ -999,3 +999,34 @@ def test_a_bolt_standing_upright_is_matched_by_its_own_level_view():
     match = match_pick(pick.pose, pick.rough_pose, scene.truth, database.mesh_vertices, database.mesh_symmetry)
     assert match.free and match.errors["rough_axis_deg"] < 1.0
     assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0
+
+
+def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_further_down_the_wider_search():
+    # development bracket crowded-0003 of seeds 1800000, simulated as the benchmark does, on build-db's database: the
+    # free bracket's own piece is its long leg, tilted; its short leg stands nearly on edge, a strip cut apart by its
+    # depth edge. The views that fit the leg best leave the short leg out (hidden under the long one), each over
+    # part of the leg: the wider search's six distinct best were all refused, and the views nearest the truth,
+    # their depth error raised by the standing leg a few degrees off, came tenth
+    from benchmarks.parts import default_database_config
+    from registration.locate import StageTimer
+    from registration.segment import segment_topmost
+
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 1802003)
+    truth = np.asarray(next(r["pose"] for r in scene.truth["instances"] if r["id"] == 13))
+    database = build_database(bracket.mesh, scene.scan.calibration, default_database_config(bracket),
+                              part_name=bracket.name)
+    found = {}
+    for top_k in (6, LocateConfig.piece_top_k):
+        locator = Locator(database, LocateConfig.for_database(database, piece_top_k=top_k))
+        state = locator.prepare(scene.scan)
+        candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
+                                    locator.config.spikes.max_spike_px)
+        piece = next(g for g in candidate.groupings if candidate.name_of(g) == "piece 0")
+        assert state.heights[piece].size > 1000     # the long leg alone: the search a retry makes of it
+        found[top_k] = locator.search(state, candidate, piece, StageTimer(), wider=True,   # as `locate` searches it
+                                      sure=candidate.guessed(piece))
+    estimate, accepted, _ = found[6]
+    assert not accepted and mssd(estimate.pose, truth, bracket.mesh.vertices, bracket.symmetry) > 20.0
+    estimate, accepted, _ = found[LocateConfig.piece_top_k]
+    assert accepted and mssd(estimate.pose, truth, bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
