@@ -11,7 +11,7 @@ demo: $(STAMP)
 	$(BIN)/binpick demo --out demo-output
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 # Open3D's wheel does not import without libusb-1.0; the test of `binpick view` renders its page in
 # Debian's Chromium.

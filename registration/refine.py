@@ -44,8 +44,10 @@ OUTLINE_CAP_PX = 4
 OUTLINE_REFINE = 5
 # ...and a shift is taken only if it brings the outline this much closer (a fraction of the distance before).
 OUTLINE_GAIN = 0.8
-# Turns of a flat face's outline are tried this far apart.
+# Turns of a flat face's outline are tried this far apart, first every this many steps over the whole range
+# (and at the coarse shifts), then every step about the best of those.
 OUTLINE_TURN_STEP_DEG = 0.5
+OUTLINE_COARSE_TURN_STEPS = 4
 
 
 @dataclass(frozen=True)
@@ -308,7 +310,9 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     turn_deg : float
         Where both horizontal directions are unobserved (a flat face up: a plate, a
         bracket's leg), ICP cannot observe the turn about the vertical either; the
-        outline is then also turned, about its centre, within this (0: not turned).
+        outline is then also turned, about its centre, within this (0: not turned):
+        every `OUTLINE_COARSE_TURN_STEPS` turn steps with every shift, then every
+        `OUTLINE_TURN_STEP_DEG` about the best of those.
     """
     from scipy import ndimage
 
@@ -334,23 +338,33 @@ def align_outline(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model
     pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
     x, y = c * calibration.x_pitch_mm, r * calibration.y_pitch_mm   # window mm
     centre = np.array([x.mean(), y.mean()])
+    pixel = np.array([calibration.x_pitch_mm, calibration.y_pitch_mm])
+    outline, field = np.stack([x, y], axis=1), distance.astype(np.float32)
+
+    def scorer(angles: np.ndarray) -> OutlineCost:
+        return OutlineCost(field, turn_about(outline, centre, angles) / pixel, basis / pixel[:, None],
+                           OUTLINE_CAP_PX * pitch)
+
+    stages = ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE))
     angles = np.zeros(1)
     if turn_deg > 0 and basis.shape[1] == 2:  # a grid through 0: no turn is the first candidate
+        # every few steps over the whole range with every shift, then every step about the best turn
         steps = int(turn_deg // OUTLINE_TURN_STEP_DEG)
-        angles = np.arange(-steps, steps + 1) * OUTLINE_TURN_STEP_DEG
-    turned = turn_about(np.stack([x, y], axis=1), centre, angles)           # (A, N, 2) mm
-    pixel = np.array([calibration.x_pitch_mm, calibration.y_pitch_mm])
-    scorer = OutlineCost(distance.astype(np.float32), turned / pixel, basis / pixel[:, None], OUTLINE_CAP_PX * pitch)
-    # coarse to fine, every turn at once: a grid of shifts about each turn's best so far
-    best = np.zeros((len(angles), basis.shape[1]))
-    for reach, step in ((config.max_shift_mm, pitch), (pitch, pitch / OUTLINE_REFINE)):
-        grid = shift_grid(reach, step, basis.shape[1])                      # (S, m)
-        costs = scorer(best[:, None, :] + grid[None])                       # (A, S)
-        chosen = np.argmin(costs, axis=1)
-        best, values = best + grid[chosen], costs[np.arange(len(angles)), chosen]
+        coarse = np.arange(-(steps // OUTLINE_COARSE_TURN_STEPS), steps // OUTLINE_COARSE_TURN_STEPS + 1)
+        coarse_angles = coarse * OUTLINE_COARSE_TURN_STEPS * OUTLINE_TURN_STEP_DEG
+        shifts, values = best_shifts(scorer(coarse_angles), np.zeros((len(coarse), basis.shape[1])), stages)
+        k = int(np.lexsort((np.abs(coarse_angles), values))[0])
+        around = coarse[k] * OUTLINE_COARSE_TURN_STEPS + np.arange(1 - OUTLINE_COARSE_TURN_STEPS,
+                                                                  OUTLINE_COARSE_TURN_STEPS)
+        angles = around[np.abs(around) <= steps] * OUTLINE_TURN_STEP_DEG
+        start = np.tile(shifts[k], (len(angles), 1))
+        stages = stages[1:]
+    else:
+        start = np.zeros((1, basis.shape[1]))
+    best, values = best_shifts(scorer(angles), start, stages)
     # the least cost, and of equal costs the smallest turn
     k = int(np.lexsort((np.abs(angles), values))[0])
-    before = float(scorer(np.zeros((1, 1, basis.shape[1])), turns=[int(np.argmin(np.abs(angles)))])[0, 0])
+    before = float(scorer(np.zeros(1))(np.zeros((1, 1, basis.shape[1])))[0, 0])
     if values[k] > OUTLINE_GAIN * before:
         return pose  # not clearly better than where it was: noise, not an outline
     best, angle = best[k], float(angles[k])
@@ -424,6 +438,19 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     return moved
 
 
+def best_shifts(cost: "OutlineCost", start: np.ndarray, stages) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse to fine, every turn of `cost` at once: the grid of shifts (`shift_grid`) of each (reach, step) of
+    `stages` about each turn's best so far, from `start` (A, m). Returns each turn's best shift (A, m) and its cost
+    (A,)."""
+    best, values = start, None
+    for reach, step in stages:
+        grid = shift_grid(reach, step, start.shape[1])                       # (S, m)
+        costs = cost(best[:, None, :] + grid[None])                          # (A, S)
+        chosen = np.argmin(costs, axis=1)
+        best, values = best + grid[chosen], costs[np.arange(len(best)), chosen]
+    return best, values
+
+
 def turn_about(points: np.ndarray, centre: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
     """(A, N, 2): the 2-D `points` (N, 2) turned about `centre` by each of `angles_deg` (counter-clockwise)."""
     radians = np.radians(angles_deg)
@@ -457,12 +484,11 @@ class OutlineCost:
     def __init__(self, distance: np.ndarray, turned: np.ndarray, basis: np.ndarray, cap: float):
         self.distance, self.turned, self.basis, self.cap = distance, turned.astype(np.float32), basis, cap
 
-    def __call__(self, shifts: np.ndarray, turns=slice(None)) -> np.ndarray:
-        """(A, S) costs of the shifts (A, S, m), one set of S per turn (`turns`: which of the A turns)."""
+    def __call__(self, shifts: np.ndarray) -> np.ndarray:
+        """(A, S) costs of the shifts (A, S, m), one set of S per turn."""
         offsets = (shifts @ self.basis.T).astype(np.float32)                         # (A, S, 2) pixels
-        turned = self.turned[turns]
-        cols = turned[:, None, :, 0] + offsets[:, :, None, 0]                          # (A, S, N)
-        rows = turned[:, None, :, 1] + offsets[:, :, None, 1]
+        cols = self.turned[:, None, :, 0] + offsets[:, :, None, 0]                     # (A, S, N)
+        rows = self.turned[:, None, :, 1] + offsets[:, :, None, 1]
         return np.minimum(sample_bilinear(self.distance, cols, rows), self.cap).mean(axis=-1)
 
 

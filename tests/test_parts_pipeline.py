@@ -223,7 +223,7 @@ def test_a_part_that_is_not_the_database_s_is_not_picked(shape):
     assert not result.picks, [(p.confidence, p.pose[:3, 3]) for p in result.picks]
 
 
-@pytest.mark.parametrize("turned_deg", [0.0, 3.0])
+@pytest.mark.parametrize("turned_deg", [0.0, 3.0, -3.5])
 def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned_deg):
     # a plate lying flat: ICP sees only horizontal faces and cannot observe the turn about the vertical
     from registration.refine import RefineConfig, align_outline
@@ -238,8 +238,8 @@ def test_a_flat_face_up_gets_its_turn_about_the_vertical_from_its_outline(turned
     weak = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])   # both horizontal directions unobserved
     aligned = align_outline(start, weak, scene.scan.heights, model.heights(start, calibration), calibration,
                             RefineConfig(max_shift_mm=2.0), edge_jump_mm=1.5, agree_mm=0.5, turn_deg=4.5)
-    # a plate already turned right stays (the turns tried run through 0); one 3 deg off comes back to within
-    # the outline's resolution
+    # a plate already turned right stays (the turns tried run through 0); one 3 or 3.5 deg off (between the turns
+    # tried first, every 2 deg) comes back to within the outline's resolution
     assert rotation_error_deg(aligned, truth) < (0.2 if turned_deg == 0 else 0.75)
     assert np.linalg.norm(aligned[:2, 3] - truth[:2, 3]) < 0.5
 
