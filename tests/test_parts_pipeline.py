@@ -315,7 +315,7 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     first = Hypothesis(-1, 0.5, side, (0.0, 0.0))
 
     class FirstOnItsSide(Locator):
-        def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None):
+        def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None, piece=False):
             return super().rough(state, grouping, exhaustive, wider, ranking) if wider else [first]
 
     located = FirstOnItsSide(database)
@@ -355,7 +355,7 @@ def test_the_hypotheses_a_sure_pose_that_explains_little_ended_are_searched_wide
                   Hypothesis(-2, 0.4, truth @ near, (0.0, 0.0))]
 
     class SideFirst(Locator):
-        def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None):
+        def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None, piece=False):
             return hypotheses
 
     locator = SideFirst(database)
