@@ -68,6 +68,13 @@ class SegmentConfig:
         Depth of the band below a structure's top that `oversized_tops` measures.
     max_top_extent_mm : float
         A band wider than this cannot be the top of one part (a bin rim, an empty floor).
+    regroup_band_mm : float or None
+        Faces the depth edges ate are the grouping's own (`regroup`) down to this far below
+        its median height: a face at its own height, level, is above and below the median
+        by the scan's noise alone (development bracket seq00-0007 of seeds 1700000 and
+        1900000: the last bracket, standing on its legs' edges, seen as a V of 4-px strips
+        the edges cut to 12-px fragments; of its 385 px, 126 regrouped). None: half the
+        `fine_edge_jump_mm`, a step no face makes between two pixels.
     """
 
     cut_depth_mm: float
@@ -82,6 +89,11 @@ class SegmentConfig:
     neck_fraction: float = 0.5
     top_band_mm: float = 3.0
     max_top_extent_mm: float = 30.0
+    regroup_band_mm: float | None = None
+
+    def regroup_band(self) -> float:
+        """`regroup_band_mm`, or half the `fine_edge_jump_mm` where it is None."""
+        return self.fine_edge_jump_mm / 2 if self.regroup_band_mm is None else self.regroup_band_mm
 
     @classmethod
     def for_part(cls, diameter_mm: float, template_areas_px: np.ndarray, calibration: Calibration,
@@ -446,13 +458,14 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     return joined
 
 
-def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_label_px: int) -> np.ndarray | None:
+def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_label_px: int,
+            band_mm: float = 0.0) -> np.ndarray | None:
     """`chosen` with the faces above it that depth edges ate, where there are any.
 
     Edges are dilated before labelling, so a face narrower than a few pixels (the top of
     a 2 mm wall: 4 pixels at 0.5 mm) is eaten whole and belongs to no label, or only to
     a fragment too small to count. Such pixels, higher than the grouping's median
-    height and connected to it through each other, are the part's own faces that its
+    height (less `band_mm`) and connected to it through each other, are the part's own faces that its
     edges cut off: a U-channel lying open side up shows its web as a label and its
     walls as edges only. What lies lower (the floor round the part, a part beneath)
     stays out.
@@ -467,6 +480,8 @@ def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_lab
         Heights in mm, NaN where there is nothing to group.
     min_label_px : int
         Labels smaller than this count as eaten too.
+    band_mm : float
+        Eaten pixels down to this far below the grouping's median height count as above it.
 
     Returns
     -------
@@ -479,7 +494,7 @@ def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_lab
     labelled = (areas[labels] >= min_label_px) & (labels > 0)
     level = float(np.nanmedian(heights[chosen]))
     with np.errstate(invalid="ignore"):
-        eaten = np.isfinite(heights) & ~labelled & (heights > level)
+        eaten = np.isfinite(heights) & ~labelled & (heights > level - band_mm)
     pieces, _ = compiled.label(eaten | chosen, connectivity=8)
     touching = np.unique(pieces[chosen])
     grown = in_labels(pieces, touching[touching > 0]) | chosen
@@ -645,7 +660,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     else:  # neither algorithm made a part of the top: hand on what lies there, to be judged or set aside
         at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
         chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
-    regrouped = regroup(chosen, fine_all, local, config.fragment_area_px)
+    regrouped = regroup(chosen, fine_all, local, config.fragment_area_px, config.regroup_band())
     mask = _in_scan(chosen, local, window, usable.shape, config)
 
     def split() -> tuple[np.ndarray, ...]:

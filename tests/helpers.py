@@ -31,3 +31,24 @@ def random_heights(seed: int, count: int, largest_px: int, sigma_mm: float, miss
         heights = rng.normal(0.0, sigma_mm, shape).cumsum(axis=int(rng.integers(0, 2)))
         heights[rng.random(shape) < rng.random() * missing] = np.nan
         yield heights
+
+
+def benchmark_scene(part, set_name: str, seed: int):
+    """One scene of a `benchmarks/parts.py` scene set, simulated as the benchmark does: its scene k of a set whose
+    first seed is S (`part_seed`) is seed S + k."""
+    from benchmarks.parts import SCENE_SETS
+    from scanner.scene import simulate_piles
+
+    scene_set = SCENE_SETS[set_name]
+    return next(simulate_piles(1, seed=seed, config=scene_set.config(scene_set.parts), part=part))
+
+
+def benchmark_sequence_scene(part, seed: int, index: int):
+    """Scan `index` of a `benchmarks/parts.py` sequence whose first seed is `seed` (`part_seed`), simulated as the
+    benchmark does (its sequence k is seed S + k; this is sequence 0)."""
+    from benchmarks.parts import SCENE_SETS
+    from scanner.scene import simulate_sequence
+
+    sequence = SCENE_SETS["sequence"]
+    return next(s for s in simulate_sequence(seed, sequence.config(sequence.parts), part)
+                if s.name.endswith(f"{index:04d}"))

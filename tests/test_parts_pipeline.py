@@ -20,6 +20,7 @@ from scanner.pile import Bin
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 from scanner.zoo import ChannelSize, zoo_part
 
+from helpers import benchmark_scene, benchmark_sequence_scene
 from poses import lying_flat, resting_on
 
 FLOOR_MM = 10.0
@@ -648,26 +649,6 @@ def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_tem
     assert state.rim_sought and rim.sum() > 500 and bolt_pixels.sum() > 50
     assert state.unsegmented()[rim].mean() > 0.99 and not state.unsegmented()[bolt_pixels].any()
     np.testing.assert_array_equal(state.searchable(), searchable)
-
-
-def benchmark_scene(part, set_name: str, seed: int):
-    """One scene of a `benchmarks/parts.py` scene set, simulated as the benchmark does: its scene k of a set whose
-    first seed is S (`part_seed`) is seed S + k."""
-    from benchmarks.parts import SCENE_SETS
-
-    scene_set = SCENE_SETS[set_name]
-    return next(simulate_piles(1, seed=seed, config=scene_set.config(scene_set.parts), part=part))
-
-
-def benchmark_sequence_scene(part, seed: int, index: int):
-    """Scan `index` of a `benchmarks/parts.py` sequence whose first seed is `seed` (`part_seed`), simulated as the
-    benchmark does (its sequence k is seed S + k; this is sequence 0)."""
-    from benchmarks.parts import SCENE_SETS
-    from scanner.scene import simulate_sequence
-
-    sequence = SCENE_SETS["sequence"]
-    return next(s for s in simulate_sequence(seed, sequence.config(sequence.parts), part)
-                if s.name.endswith(f"{index:04d}"))
 
 
 def coarse_locator(part, step_deg: float) -> Locator:

@@ -19,7 +19,7 @@ from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile, simulate_piles
 from scanner.spikes import remove_spikes
 
-from helpers import random_heights
+from helpers import benchmark_sequence_scene, random_heights
 from poses import FLOOR_MM, lying_flat, lying_pose, resting_on
 
 
@@ -720,3 +720,37 @@ def _channel_database():
     from scanner.zoo import zoo_part
 
     return build_database(zoo_part("channel").mesh, Calibration(), DatabaseConfig(step_deg=60.0), part_name="channel")
+
+
+@pytest.mark.parametrize("band_mm", [None, 0.0])
+def test_a_bracket_standing_on_its_legs_edges_is_regrouped_with_the_level_strips_its_edges_ate(band_mm):
+    # the last bracket of a sequence, standing on its legs' edges (development bracket seq00-0007 of seeds 1900000,
+    # simulated as the benchmark does; 1700000 alike: no pick): seen from above, a V of two 2-mm (4-px) strips 16 mm
+    # above the floor, the shadow beside them; the edges cut the strips to fragments of 12 px, and what lies at the
+    # peak is a few of them. Regrouped, the strips come back whole, those below the grouping's median height by the
+    # scan's noise too
+    from dataclasses import replace
+
+    from registration.locate import Locator, thinnest_extent_mm
+    from registration.verify import PosedModel
+    from scanner.zoo import zoo_part
+
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 1904000, 7)
+    truth = np.asarray(scene.truth["instances"][0]["pose"])
+    calibration = scene.scan.calibration
+    top = PosedModel(bracket.mesh).heights(truth, calibration)
+    strips = np.isfinite(top) & np.isfinite(scene.scan.heights) & (scene.scan.heights > FLOOR_MM + 8.0)
+    database = build_database(bracket.mesh, calibration, DatabaseConfig(step_deg=30.0), part_name=bracket.name)
+    # the thresholds of build-db's database for the bracket (its templates cover 390-2 305 px)
+    segment = replace(SegmentConfig.for_part(database.part_diameter_mm, np.array([390, 2305]), calibration,
+                                             thickness_mm=thinnest_extent_mm(bracket.mesh)), regroup_band_mm=band_mm)
+    locator = Locator(database, replace(LocateConfig.for_database(database), segment=segment))
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, calibration, segment, state.exclude)
+    assert strips.sum() > 350 and (candidate.mask & strips).sum() < 0.2 * strips.sum()
+    regrouped = candidate.regrouped if candidate.regrouped is not None else candidate.mask
+    if band_mm is None:     # the default: half the fine edge step
+        assert (regrouped & strips).sum() > 0.95 * strips.sum()
+    else:                   # only the strips' pixels above the median (as it was)
+        assert (regrouped & strips).sum() < 0.5 * strips.sum()
