@@ -119,8 +119,8 @@ def main(argv=None) -> int:
     # report at 354007b (2026-12-24), 140000 on those of the report at 1875550 (2026-12-24, the day's second
     # session), 150000 on those of the report at ed7b03f (the day's third) and 160000 on those of the report at
     # 61067ef (the same session; the default, which makes accuracy.md again), 170000 and 180000 on those of the
-    # reports at 014f60f and 2faad00 (the day's fourth session), 190000 on those of the report at 92e2f42 (the
-    # day's fifth). The next fresh ones: 200000 on.
+    # reports at 014f60f and 2faad00 (the day's fourth session), 190000 and 200000 on those of the reports at
+    # 92e2f42 and 4580748 (the day's fifth). The next fresh ones: 210000 on.
     parser.add_argument("--seed", type=int, default=160000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")
