@@ -1219,6 +1219,15 @@ def overlap_iou(overlap, candidate_px, shared):  # pragma: no cover - compiled
     return np.float64(shared) / (union if union > 1.0 else 1.0)
 
 
+@njit(cache=True, inline="always")
+def shared_bits(first, second):  # pragma: no cover - compiled
+    """The pixels two masks packed alike (`scanner.compiled.pack_bits`, one row of words each) both hold."""
+    count = 0
+    for w in range(first.shape[0]):
+        count += popcount(first[w] & second[w])
+    return count
+
+
 @njit(cache=True, nogil=True, error_model="numpy")  # numpy's division: x / 0 is inf or nan, not an error
 def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2, outline_bits, inner_bits, area,
                            valid_bits, candidate_bits, valid, scan, scan2, candidate_px, min_coverage, min_iou,
@@ -1242,7 +1251,7 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
     picked from the view 5 deg off, 0.63 mm off, not from its own (development
     M8x16 standing-0002 of seeds 1700000).
     """
-    k_count, m, words = len(area), valid.shape[1], valid_bits.shape[1]
+    k_count, m = len(area), valid.shape[1]
     error = np.full((k_count, m), np.inf)
     iou, ok = np.empty(m, np.float64), np.empty(m, np.bool_)
     sum_t, sum_t2 = np.empty(m, np.float32), np.empty(m, np.float32)
@@ -1251,10 +1260,8 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
         floor = area[i] if area[i] > np.float32(1) else np.float32(1)
         placeable = False
         for s in range(m):
-            overlap, shared = 0, 0
-            for w in range(words):
-                overlap += popcount(outline_bits[i, w] & valid_bits[s, w])
-                shared += popcount(outline_bits[i, w] & candidate_bits[s, w])
+            overlap = shared_bits(outline_bits[i], valid_bits[s])
+            shared = shared_bits(outline_bits[i], candidate_bits[s])
             iou[s] = overlap_iou(overlap, candidate_px[s], shared)
             ok[s] = np.float32(overlap) / floor >= min_coverage and iou[s] > min_iou
             placeable = placeable or ok[s]
@@ -1277,10 +1284,7 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
         for s in range(m):
             if not ok[s]:
                 continue
-            compared = 0
-            for w in range(words):
-                compared += popcount(inner_bits[i, w] & valid_bits[s, w])
-            count = np.float32(compared)
+            count = np.float32(shared_bits(inner_bits[i], valid_bits[s]))
             if count < min_overlap:
                 continue
             rms = masked_moments(count, sum_t[s], sum_t2[s], sum_s[s], sum_s2[s], sum_ts[s])[3]

@@ -465,10 +465,10 @@ def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_lab
     Edges are dilated before labelling, so a face narrower than a few pixels (the top of
     a 2 mm wall: 4 pixels at 0.5 mm) is eaten whole and belongs to no label, or only to
     a fragment too small to count. Such pixels, higher than the grouping's median
-    height (less `band_mm`) and connected to it through each other, are the part's own faces that its
-    edges cut off: a U-channel lying open side up shows its web as a label and its
-    walls as edges only. What lies lower (the floor round the part, a part beneath)
-    stays out.
+    height less `band_mm` and connected to it through each other, are the part's own
+    faces that its edges cut off: a U-channel lying open side up shows its web as a
+    label and its walls as edges only. What lies lower (the floor round the part, a
+    part beneath) stays out.
 
     Parameters
     ----------

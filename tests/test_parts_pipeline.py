@@ -997,14 +997,15 @@ def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_fur
     truth = np.asarray(next(r["pose"] for r in scene.truth["instances"] if r["id"] == 13))
     database = build_database(bracket.mesh, scene.scan.calibration, default_database_config(bracket),
                               part_name=bracket.name)
+    locator = Locator(database)
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
+                                locator.config.spikes.max_spike_px)
+    piece = next(g for g in candidate.groupings if candidate.name_of(g) == "piece 0")
+    assert piece.sum() > 1000     # the long leg alone: the search a retry makes of it
     found = {}
     for top_k in (6, LocateConfig.piece_top_k):
-        locator = Locator(database, LocateConfig.for_database(database, piece_top_k=top_k))
-        state = locator.prepare(scene.scan)
-        candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
-                                    locator.config.spikes.max_spike_px)
-        piece = next(g for g in candidate.groupings if candidate.name_of(g) == "piece 0")
-        assert state.heights[piece].size > 1000     # the long leg alone: the search a retry makes of it
+        locator.config = replace(locator.config, piece_top_k=top_k)   # the index is the same for both
         found[top_k] = locator.search(state, candidate, piece, StageTimer(), wider=True,   # as `locate` searches it
                                       sure=candidate.guessed(piece))
     estimate, accepted, _ = found[6]
