@@ -86,6 +86,9 @@ class LocateConfig:
     max_picks : int
         Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
         does not end the search: a free part further down comes first if there is one.
+    min_doubtful_explanation : float
+        A doubtful pick whose `explanation_score` is below this (it leaves most of the
+        pixels segmented for it unexplained) is no pick (`Locator.explains_little`).
     roi_mm : (x0, y0, x1, y1) or None
         Region of interest in the scanner frame; pixels outside (a bin's rim, the
         conveyor) are never parts.
@@ -155,6 +158,7 @@ class LocateConfig:
     retry_refine_count: int = 64
     piece_top_k: int = 12
     max_picks: int = 1
+    min_doubtful_explanation: float = 0.5
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
     bin: Bin | None = None
@@ -454,6 +458,9 @@ class Locator:
             state.set_aside(self.searched(candidate, estimate, accepted, score), self.config.source_margin_px)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
+        # a pick that may lie under something and explains little of its segment is none
+        result.rejected += [p for p in result.picks if self.explains_little(p)]
+        result.picks = [p for p in result.picks if not self.explains_little(p)]
         # top down as found, but a pick that may lie under something comes after those that do not
         result.picks.sort(key=self.rank)
         del result.picks[self.config.max_picks:]
@@ -764,6 +771,21 @@ class Locator:
             return False, False, False, 0.0
         unexplained = pick.explanation is not None and not self.explains(pick.explanation)
         return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
+
+    def explains_little(self, pick: PoseEstimate) -> bool:
+        """Whether the pick is doubtful and its `explanation_score` below `min_doubtful_explanation`: the scan may
+        show something on it, and most of the pixels segmented for it are not its own.
+
+        Either alone is common in a right pick (a free part beside a higher one is shadowed; a
+        segment often holds a neighbour's pixels), both together are not: of the doubtful
+        first picks of development bracket scenes that did not explain their segment (seeds
+        1500000-1700000, their sequences 1 to 9 among them), those scoring 0.04, 0.22 and 0.40
+        were 30-40 mm off or on a part something lay on, one at 0.45 was 1.2 mm off, and those
+        at 0.57, 0.66 and 0.72 were right. A part sampled as round always explains its segment
+        (`explains`).
+        """
+        return (pick.explanation is not None and not self.symmetry.continuous and self.doubtful(pick)
+                and pick.explanation < self.config.min_doubtful_explanation)
 
     def searched(self, candidate: Candidate, estimate: PoseEstimate | None, accepted: bool,
                  score: float) -> np.ndarray:

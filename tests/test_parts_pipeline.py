@@ -982,22 +982,32 @@ def test_a_bolt_standing_upright_is_matched_by_its_own_level_view():
     assert match.errors["translation_mm"] < 0.5 and match.errors["axis_deg"] < 2.0
 
 
-def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_further_down_the_wider_search():
+@pytest.fixture(scope="module")
+def bracket_default_database():
+    """The bracket's database as `build-db` makes it with no options (`benchmarks.parts.default_database_config`),
+    at the benchmark scenes' calibration."""
+    from benchmarks.parts import SCENE_SETS, default_database_config
+
+    bracket = zoo_part("bracket")
+    calibration = SCENE_SETS["pile"].config(1).calibration
+    return build_database(bracket.mesh, calibration, default_database_config(bracket), part_name=bracket.name)
+
+
+def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_further_down_the_wider_search(
+        bracket_default_database):
     # development bracket crowded-0003 of seeds 1800000, simulated as the benchmark does, on build-db's database: the
     # free bracket's own piece is its long leg, tilted; its short leg stands nearly on edge, a strip cut apart by its
     # depth edge. The views that fit the leg best leave the short leg out (hidden under the long one), each over
     # part of the leg: the wider search's six distinct best were all refused, and the views nearest the truth,
     # their depth error raised by the standing leg a few degrees off, came tenth
-    from benchmarks.parts import default_database_config
     from registration.locate import StageTimer
     from registration.segment import segment_topmost
 
     bracket = zoo_part("bracket")
     scene = benchmark_scene(bracket, "crowded", 1802003)
     truth = np.asarray(next(r["pose"] for r in scene.truth["instances"] if r["id"] == 13))
-    database = build_database(bracket.mesh, scene.scan.calibration, default_database_config(bracket),
-                              part_name=bracket.name)
-    locator = Locator(database)
+    assert scene.scan.calibration == bracket_default_database.calibration
+    locator = Locator(bracket_default_database)
     state = locator.prepare(scene.scan)
     candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
                                 locator.config.spikes.max_spike_px)
@@ -1012,3 +1022,19 @@ def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_fur
     assert not accepted and mssd(estimate.pose, truth, bracket.mesh.vertices, bracket.symmetry) > 20.0
     estimate, accepted, _ = found[LocateConfig.piece_top_k]
     assert accepted and mssd(estimate.pose, truth, bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_doubtful_bracket_pose_that_explains_little_of_its_segment_is_no_pick(bracket_default_database):
+    # development bracket seq03-0003 of seeds 1500000 (a sequence the benchmark does not run), simulated as the
+    # benchmark does: no candidate gave a sure pose; the only one accepted was doubtful (shadowed, its outline
+    # reached over), left most of its segment unexplained (`explanation_score` 0.04) and lay 30 mm from any part;
+    # picked at 0.89, it was confidently wrong. Refused, the scan has no pick.
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 1504000 + 3, 3)
+    locator = Locator(bracket_default_database)
+    result = locator.locate(scene.scan)
+    assert result.picks == []
+    accepted = [search.estimate for search in result.searches if search.accepted]
+    assert len(accepted) == 1 and locator.explains_little(accepted[0]) and accepted[0].explanation < 0.1
+    poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
+    assert min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in poses) > 20.0
