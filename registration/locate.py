@@ -158,7 +158,7 @@ class LocateConfig:
     retry_refine_count: int = 64
     piece_top_k: int = 12
     max_picks: int = 1
-    min_doubtful_explanation: float = 0.5
+    min_doubtful_explanation: float = 0.25
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
     bin: Bin | None = None
@@ -777,12 +777,14 @@ class Locator:
         show something on it, and most of the pixels segmented for it are not its own.
 
         Either alone is common in a right pick (a free part beside a higher one is shadowed; a
-        segment often holds a neighbour's pixels), both together are not: of the doubtful
-        first picks of development bracket scenes that did not explain their segment (seeds
-        1500000-1700000, their sequences 1 to 9 among them), those scoring 0.04, 0.22 and 0.40
-        were 30-40 mm off or on a part something lay on, one at 0.45 was 1.2 mm off, and those
-        at 0.57, 0.66 and 0.72 were right. A part sampled as round always explains its segment
-        (`explains`).
+        segment often holds a neighbour's pixels), both together less so. Of the first picks of
+        development bracket scenes (seeds 1500000-1800000, 427 scans, the sequences 1 to 9
+        that the benchmark does not run among them) that were doubtful and did not explain
+        their segment, those scoring 0.04 and 0.22 lay 30-40 mm from any part (sequences of
+        1500000), those from 0.31 up were right but for one at 0.40 (a part something lay
+        on) and one at 0.45 (1.2 mm off); the threshold of 0.5 first taken from 1500000 alone
+        would have refused three right picks of 1600000-1800000. A part sampled as round
+        always explains its segment (`explains`).
         """
         return (pick.explanation is not None and not self.symmetry.continuous and self.doubtful(pick)
                 and pick.explanation < self.config.min_doubtful_explanation)
