@@ -1,9 +1,9 @@
 """Refinement of a rough pose by ICP between the part's mesh and the scan (Park et al. 2010).
 
-Open3D's point-to-plane ICP with a robust (Tukey) kernel aligns the scan points
-near the posed model to points sampled on the mesh that face the scanner, in a few
-rounds of shrinking correspondence distance; each round recomputes which model
-points face the scanner.
+Point-to-plane ICP with a robust (Tukey) kernel (`registration.icp`, Open3D's
+algorithm compiled) aligns the scan points near the posed model to points sampled on
+the mesh that face the scanner, in a few rounds of shrinking correspondence distance;
+each round recomputes which model points face the scanner.
 
 A part seen from one side may not pin down all six degrees of freedom: the flat top
 of a bolt standing on its head lets ICP slide sideways by centimetres. After ICP the
@@ -11,26 +11,23 @@ normals of the final correspondences show along which directions the visible
 surface observes a translation; the origin moves only along those, keeps the rough
 pose's position along the others, and may not move or turn beyond a bound at all.
 
-ICP runs on one thread (`one_open3d_thread`): Open3D parallelizes with oneAPI TBB, whose
-reductions (the normal equations summed over the correspondences) add in an order that
-changes from call to call, and on a surface that observes a direction only weakly (a
-standing bolt's flat top) those last-bit differences grew to millimetres and flipped
-picks between runs. One thread sums in one order: the same scan gives the same pose.
-OMP_NUM_THREADS does not reach TBB; `open3d.utility.set_max_threads` does.
+ICP sums its normal equations in one order on one thread: Open3D's own ICP, on several
+threads, summed in an order that changed from call to call, and on a surface that
+observes a direction only weakly (a standing bolt's flat top) those last-bit
+differences grew to millimetres and flipped picks between runs.
 """
 
 from __future__ import annotations
 
 import math
-import threading
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+from .icp import point_to_plane_icp
 
 # Scan points the spin search compares at most.
 SPIN_POINTS = 300
@@ -150,65 +147,22 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     """Refine `rough_pose` so that the model surface fits `scan_points` (N, 3, scanner frame).
 
     ICP estimates the scanner -> model transform, the source being the scan and the
-    target the model surface (whose normals are exact).
+    target the model surface (whose normals are exact), one round per correspondence
+    distance (`registration.icp.point_to_plane_icp`).
     """
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan_points))
     estimate = np.linalg.inv(rough_pose)
-    result, target_index = None, None
-    with one_open3d_thread():
-        for distance in config.correspondence_mm:
-            rotation = np.linalg.inv(estimate)[:3, :3]
-            facing = surface.facing(rotation, config.facing_deg)
-            if target_index is None or not np.array_equal(facing, target_index):  # else the last round's target
-                target_index = facing
-                target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(surface.points[target_index]))
-                target.normals = o3d.utility.Vector3dVector(surface.normals[target_index])
-            kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
-            result = reg.registration_icp(
-                source, target, distance, estimate,
-                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
-                reg.ICPConvergenceCriteria(relative_fitness=config.converged, relative_rmse=config.converged,
-                                           max_iteration=config.iterations))
-            estimate = np.asarray(result.transformation)
+    fitness, rmse, pairs, target_index = 0.0, 0.0, np.zeros((0, 2), int), None
+    for distance in config.correspondence_mm:
+        rotation = np.linalg.inv(estimate)[:3, :3]
+        target_index = surface.facing(rotation, config.facing_deg)
+        kernel = config.kernel_mm if config.kernel_mm > 0 else distance  # 0: the round's own distance
+        estimate, fitness, rmse, pairs = point_to_plane_icp(
+            scan_points, surface.points[target_index], surface.normals[target_index], distance, estimate, kernel,
+            config.converged, config.iterations)
     pose = np.linalg.inv(estimate)
-    matched = np.asarray(result.correspondence_set)
-    normals = surface.normals[target_index][matched[:, 1]] @ pose[:3, :3].T if len(matched) else np.zeros((0, 3))
+    normals = surface.normals[target_index][pairs[:, 1]] @ pose[:3, :3].T if len(pairs) else np.zeros((0, 3))
     guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
-    return Refinement(guarded, float(result.fitness), float(result.inlier_rmse), weak.shape[1], clamped, weak)
-
-
-@contextmanager
-def one_open3d_thread() -> Iterator[None]:
-    """Run the block with Open3D limited to one thread, then give back the limit it had.
-
-    Open3D's TBB reductions are not deterministic on several threads (see the module's
-    description); the limit is process-wide, so it is held only while ICP runs, and
-    given back when the last of the Python threads running ICP at once leaves.
-    """
-    import open3d as o3d
-
-    global _icp_running, _limit_before
-    with _icp_lock:
-        if _icp_running == 0:
-            _limit_before = o3d.utility.get_max_threads()
-            o3d.utility.set_max_threads(1)
-        _icp_running += 1
-    try:
-        yield
-    finally:
-        with _icp_lock:
-            _icp_running -= 1
-            if _icp_running == 0:
-                o3d.utility.set_max_threads(_limit_before)
-
-
-# Python threads inside `one_open3d_thread`, and Open3D's thread limit before the first entered.
-_icp_lock = threading.Lock()
-_icp_running = 0
-_limit_before = 0
+    return Refinement(guarded, fitness, rmse, weak.shape[1], clamped, weak)
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
