@@ -184,7 +184,7 @@ class PosedModel:
         import open3d as o3d
 
         heights = np.full(calibration.shape, np.nan)
-        window = self.window(pose, calibration)
+        window = self.hit_window(pose, calibration)
         rows, cols = window
         # the window's pixel coordinates only (as `scanner.scan.pixel_coordinates` gives them for the whole image)
         x, y = np.meshgrid(np.arange(cols.start, cols.stop) * calibration.x_pitch_mm,
@@ -199,6 +199,16 @@ class PosedModel:
         t_hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(x.shape)
         heights[window] = np.where(np.isfinite(t_hit), start - t_hit, np.nan)
         return heights
+
+    def hit_window(self, pose: np.ndarray, calibration: Calibration) -> tuple[slice, slice]:
+        """The pixels a vertical ray may meet the model on at `pose`: those over its vertices' extent (the mesh
+        lies within their hull), within `window`; a part lying long and thin fills a fraction of its circle's."""
+        rows, cols = self.window(pose, calibration)
+        x, y = self.vertices @ pose[0, :3] + pose[0, 3], self.vertices @ pose[1, :3] + pose[1, 3]
+        return (slice(max(rows.start, int(np.floor(y.min() / calibration.y_pitch_mm))),
+                      max(rows.start, min(rows.stop, int(np.ceil(y.max() / calibration.y_pitch_mm)) + 1))),
+                slice(max(cols.start, int(np.floor(x.min() / calibration.x_pitch_mm))),
+                      max(cols.start, min(cols.stop, int(np.ceil(x.max() / calibration.x_pitch_mm)) + 1))))
 
     def window(self, pose: np.ndarray, calibration: Calibration) -> tuple[slice, slice]:
         """The pixels the model can cover at `pose`: its bounding circle, clipped to the image."""

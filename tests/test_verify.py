@@ -65,6 +65,26 @@ def test_posed_model_window_holds_the_footprint(bolt, model):
     assert window[0].start >= 0 and window[1].start == 0 and window[0].stop == calibration.shape[0]
 
 
+@pytest.mark.parametrize("name", ["bracket", "bolt", "washer"])
+def test_the_model_is_raycast_over_its_vertices_extent_only_and_gives_the_same_heights(name):
+    # rays over the bounding circle's square but off the vertices' extent meet nothing: the heights are the same
+    # to the bit, for about half the rays of a part lying long and thin
+    from scanner.zoo import zoo_part
+
+    model, circle = PosedModel(zoo_part(name).mesh), PosedModel(zoo_part(name).mesh)
+    circle.hit_window = circle.window                            # every ray of the bounding circle's square
+    calibration = Calibration()
+    narrow = whole = 0
+    for k in range(40):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.random(random_state=k).as_matrix()
+        pose[:3, 3] = [-5.0 + 2.8 * k, 105.0 - 2.8 * k, 25.0]     # across the scan, off its edges at both ends
+        np.testing.assert_array_equal(model.heights(pose, calibration), circle.heights(pose, calibration))
+        narrow += np.prod([s.stop - s.start for s in model.hit_window(pose, calibration)])
+        whole += np.prod([s.stop - s.start for s in model.window(pose, calibration)])
+    assert narrow < 0.8 * whole
+
+
 # -- verify_pose ---------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("yaw", [0.0, 30.0, 75.0])
 def test_verdict_at_the_ground_truth_of_a_free_bolt(bolt, model, config, yaw):
