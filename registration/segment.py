@@ -458,6 +458,21 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     return joined
 
 
+def top_at(heights: np.ndarray, peak: tuple[int, int], band_mm: float) -> np.ndarray:
+    """(H, W) bool: the pixels joined to `peak` (8-connected) through pixels no lower than it less `band_mm`.
+
+    What a peak belongs to where its depth edges left it no label: the top of a 2 mm wall (a
+    bracket standing on its legs' edges shows an L four pixels wide, which the dilated edges
+    eat whole; development bracket sequences of seeds 1500000 and 1600000 ended so, their
+    last bracket never picked). Before, the whole window was handed on (the floor round the
+    part), and refused.
+    """
+    with np.errstate(invalid="ignore"):
+        high = heights >= heights[peak] - band_mm
+    components, _ = compiled.label(high, connectivity=8)
+    return components == components[peak]
+
+
 def regroup(chosen: np.ndarray, labels: np.ndarray, heights: np.ndarray, min_label_px: int,
             band_mm: float = 0.0) -> np.ndarray | None:
     """`chosen` with the faces above it that depth edges ate, where there are any.
@@ -658,8 +673,10 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         chosen, algorithm = joined, 2
         alternative = fine == used[0] if len(used) > 1 else None
     else:  # neither algorithm made a part of the top: hand on what lies there, to be judged or set aside
-        at_peak = labels[peak[0] - window[0].start, peak[1] - window[1].start]
-        chosen, algorithm, alternative = (labels == at_peak) if at_peak else np.isfinite(local), 0, None
+        local_peak = (peak[0] - window[0].start, peak[1] - window[1].start)
+        at_peak = labels[local_peak]
+        chosen = labels == at_peak if at_peak else top_at(local, local_peak, config.edge_jump_mm)
+        algorithm, alternative = 0, None
     regrouped = regroup(chosen, fine_all, local, config.fragment_area_px, config.regroup_band())
     mask = _in_scan(chosen, local, window, usable.shape, config)
 
@@ -774,4 +791,4 @@ def _bbox_diagonal_mm(bbox: tuple[int, int, int, int], calibration: Calibration)
 
 __all__ = ["Candidate", "Regions", "SegmentConfig", "algorithm_one", "algorithm_two", "beyond_window", "bridge",
            "continuous_components", "crop_window", "cut_below", "depth_edges", "label_regions", "oversized_tops",
-           "regroup", "segment_topmost", "split_at_necks", "surface_labels", "surface_peak", "wide_surfaces"]
+           "regroup", "segment_topmost", "split_at_necks", "surface_labels", "surface_peak", "top_at", "wide_surfaces"]

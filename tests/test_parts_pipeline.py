@@ -1038,3 +1038,28 @@ def test_a_doubtful_bracket_pose_that_explains_little_of_its_segment_is_no_pick(
     assert len(accepted) == 1 and locator.explains_little(accepted[0]) and accepted[0].explanation < 0.1
     poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
     assert min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in poses) > 20.0
+
+
+@pytest.mark.parametrize("seed, sequence", [(1604000, 7), (1504000, 0)])
+def test_the_last_bracket_standing_on_its_edge_is_picked_though_no_label_holds_its_top(bracket_default_database,
+                                                                                        seed, sequence):
+    # development bracket seq07-0007 of seeds 1600000 and seq00-0007 of 1500000 (sequences' last scans, simulated
+    # as the benchmark does): the last bracket stands on its legs' edges; its top, an L of 2 mm walls four pixels
+    # wide, is all depth edges once they are dilated, and neither algorithm made a label of it. The whole window
+    # (27 344 px, the floor round it) was handed on and refused: the bin was not emptied. The top at the peak is
+    # the L (`segment.top_at`)
+    from registration.segment import segment_topmost
+
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, seed + sequence, 7)
+    free = [r for r in scene.truth["instances"] if r["pickable"]]
+    assert len(scene.truth["instances"]) == 1 and len(free) == 1
+    locator = Locator(bracket_default_database)
+    state = locator.prepare(scene.scan)
+    candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
+                                locator.config.spikes.max_spike_px)
+    seen = scene.scan.heights > 12.0      # the part's pixels: the floor lies at 10 mm
+    assert candidate.algorithm == 0 and 250 <= candidate.mask.sum() <= 500
+    assert (candidate.mask & seen).sum() >= 0.95 * candidate.mask.sum()
+    pick = locator.locate(scene.scan).picks[0]
+    assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
