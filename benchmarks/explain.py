@@ -68,10 +68,17 @@ def pose_line(estimate, truth: dict, database, locator: Locator, state) -> str:
             f"{' ambiguous' if estimate.ambiguous else ''}{' doubtful' if locator.doubtful(estimate) else ''}")
 
 
-def explain(part, set_name: str, index: int, seed: int, count: int, picture: str | None = None) -> None:
+def explain(part, set_name: str, index: int | str, seed: int, count: int, picture: str | None = None,
+            sequences: int | None = None) -> None:
     scene_set = SCENE_SETS[set_name]
-    count = max(1, count // scene_set.parts) if scene_set.sequence else count
+    if scene_set.sequence:
+        count = sequences if sequences else max(1, count // scene_set.parts)
     items = scenes(part, scene_set, count, part_seed(seed, part.name, set_name))
+    if isinstance(index, str):     # a scan's name: seq03-0004
+        names = [path.stem for path, _, _ in items]
+        if index not in names:
+            raise SystemExit(f"{part.name}/{set_name} of seed {seed} has no scan {index} (it has {', '.join(names)})")
+        index = names.index(index)
     if not 0 <= index < len(items):
         raise SystemExit(f"{part.name}/{set_name} of seed {seed} has {len(items)} scans: no scan {index}")
     path, scan, truth = items[index]
@@ -118,12 +125,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("part", help="a zoo part's name (bolt: the bundled M8x16) or a mesh file")
     parser.add_argument("set", choices=list(SCENE_SETS))
-    parser.add_argument("index", type=int, help="the scan's index in its set (crowded-0004: 4; seq00-0006: 6)")
+    parser.add_argument("index", help="the scan's index in its set (crowded-0004: 4; seq00-0006: 6), or its name")
     parser.add_argument("--seed", type=int, default=REPORT_SEED, help="the report's seed (parts.py --seed)")
     parser.add_argument("--count", type=int, default=10, help="the report's --count")
+    parser.add_argument("--sequences", type=int, default=None, help="the report's --sequences")
     parser.add_argument("--picture", default=None, help="write the overlay of the result here (PNG)")
     args = parser.parse_args(argv)
-    explain(part_by_name(args.part), args.set, args.index, args.seed, args.count, args.picture)
+    index = int(args.index) if args.index.isdigit() else args.index
+    explain(part_by_name(args.part), args.set, index, args.seed, args.count, args.picture, args.sequences)
     return 0
 
 

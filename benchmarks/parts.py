@@ -216,6 +216,8 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default=None, help="a mesh file instead of the zoo (development)")
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--count", type=int, default=20, help="piles per set (sequences: one per 8 counted)")
+    parser.add_argument("--sequences", type=int, default=None,
+                        help="sequences emptied per part instead (each some 8 scans; sequence k is seed + k)")
     parser.add_argument("--seed", type=int, default=REPORT_SEED)
     parser.add_argument("--verbose", action="store_true", help="print every scan that is not right")
     parser.add_argument("--step", type=float, default=None, help="database step (default: build-db's)")
@@ -234,7 +236,9 @@ def main(argv=None) -> int:
             scene_set = SCENE_SETS[name]
             if scene_set.standing and not can_stand(part):
                 continue
-            count = max(1, args.count // scene_set.parts) if scene_set.sequence else args.count
+            count = args.count
+            if scene_set.sequence:
+                count = args.sequences if args.sequences else max(1, args.count // scene_set.parts)
             results.append(evaluate(part, scene_set, count, part_seed(args.seed, part.name, name), args.verbose,
                                     args.step))
             print(table(results[-1:]).splitlines()[-1], flush=True)
@@ -245,7 +249,8 @@ def main(argv=None) -> int:
                              r["sampling"]["step_deg"]) for r in results})
         write_report(args.out, "The first pick for every part", [
             __doc__.split("\n\n", 2)[2].strip(),
-            f"Seeds from {args.seed}, {args.count} piles per set.",
+            f"Seeds from {args.seed}, {args.count} piles per set"
+            + (f", {args.sequences} sequences per part." if args.sequences else "."),
             "Databases (build-db's defaults): " + "; ".join(
                 f"{p}: {n} templates, {kind} at {step:g} deg, symmetry {sym}" for p, n, sym, kind, step in databases),
             machine_line(), text], " ".join(sys.argv))
