@@ -204,8 +204,9 @@ class Candidate:
         return self.algorithm == 0 or not self.made(grouping)
 
     def is_piece(self, grouping: np.ndarray) -> bool:
-        """Whether `grouping` is one of the `pieces` (made already: a grouping that is one was asked for them)."""
-        return "pieces" in self.__dict__ and any(grouping is piece for piece in self.pieces)
+        """Whether `grouping`, one of the `groupings`, is one of the `pieces`: none of the others (asking so splits
+        no mask)."""
+        return not any(grouping is other for other in (self.mask, self.alternative, self.regrouped))
 
     def made(self, grouping: np.ndarray) -> bool:
         """Whether `grouping` is one the algorithms made: `mask` or `alternative`."""
