@@ -88,7 +88,10 @@ class LocateConfig:
         does not end the search: a free part further down comes first if there is one.
     min_doubtful_explanation : float
         A doubtful pick whose `explanation_score` is below this (it leaves most of the
-        pixels segmented for it unexplained) is no pick (`Locator.explains_little`).
+        pixels segmented for it unexplained) is no pick (`Locator.explains_little`)...
+    min_unexplaining_confidence : float
+        ...nor is a pick that does not explain its segment (`Locator.explains`) and that the
+        scan agrees with less than this (`Locator.too_unsure`).
     roi_mm : (x0, y0, x1, y1) or None
         Region of interest in the scanner frame; pixels outside (a bin's rim, the
         conveyor) are never parts.
@@ -159,6 +162,7 @@ class LocateConfig:
     piece_top_k: int = 12
     max_picks: int = 1
     min_doubtful_explanation: float = 0.25
+    min_unexplaining_confidence: float = 0.9
     roi_mm: tuple[float, float, float, float] | None = None
     camera: Camera | None = None
     bin: Bin | None = None
@@ -458,9 +462,11 @@ class Locator:
             state.set_aside(self.searched(candidate, estimate, accepted, score), self.config.source_margin_px)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
-        # a pick that may lie under something and explains little of its segment is none
-        result.rejected += [p for p in result.picks if self.explains_little(p)]
-        result.picks = [p for p in result.picks if not self.explains_little(p)]
+        # a pick that may lie under something and explains little of its segment is none, nor one the scan agrees
+        # with too little for what it leaves unexplained
+        refused = [p for p in result.picks if self.explains_little(p) or self.too_unsure(p)]
+        result.rejected += refused
+        result.picks = [p for p in result.picks if not any(p is r for r in refused)]
         # top down as found, but a pick that may lie under something comes after those that do not
         result.picks.sort(key=self.rank)
         del result.picks[self.config.max_picks:]
@@ -788,6 +794,22 @@ class Locator:
         """
         return (pick.explanation is not None and not self.symmetry.continuous and self.doubtful(pick)
                 and pick.explanation < self.config.min_doubtful_explanation)
+
+    def too_unsure(self, pick: PoseEstimate) -> bool:
+        """Whether the pick does not explain its segment (`explains`) and the scan agrees with it less than
+        `min_unexplaining_confidence`.
+
+        Of the 2 892 picks development scans found with `max_picks` unbounded (the bracket's of
+        seeds 1500000-1800000 with ten sequences each, the channel's and plate's of
+        1100000-1300000), the 22 below 0.90 all left their segment unexplained, and 18 of them
+        were wrong (a pose on no part, or on one something lay on), one right; from 0.90 to
+        0.92, 9 right and 4 wrong. No first pick of those scans changes. Fresh
+        bracket seq03-0000 of seeds 2100000 (a bracket leaning on the bin's wall, its upper end
+        in the wall's shadow) was picked so: a view turned end for end over the face the scan
+        shows, 18 mm off, at 0.88, explaining 0.42 of its segment.
+        """
+        return (pick.explanation is not None and not self.explains(pick.explanation)
+                and pick.confidence < self.config.min_unexplaining_confidence)
 
     def searched(self, candidate: Candidate, estimate: PoseEstimate | None, accepted: bool,
                  score: float) -> np.ndarray:

@@ -1063,3 +1063,19 @@ def test_the_last_bracket_standing_on_its_edge_is_picked_though_no_label_holds_i
     assert (candidate.mask & seen).sum() >= 0.95 * candidate.mask.sum()
     pick = locator.locate(scene.scan).picks[0]
     assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
+
+
+def test_a_bracket_pose_the_scan_agrees_with_too_little_for_what_it_leaves_unexplained_is_no_pick(
+        bracket_default_database):
+    # bracket seq03-0000 of seeds 2100000 (fresh for a report, then read), simulated as the benchmark does: a bracket
+    # leaning on the bin's wall, its upper end in the wall's shadow; a view turned end for end fitted the face the
+    # scan shows, 18 mm off, not doubtful, at 0.88, explaining 0.42 of its segment: confidently wrong
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 2104000 + 3, 0)
+    locator = Locator(bracket_default_database)
+    result = locator.locate(scene.scan)
+    assert result.picks == []
+    accepted = [search.estimate for search in result.searches if search.accepted]
+    assert len(accepted) == 1 and locator.too_unsure(accepted[0]) and not locator.doubtful(accepted[0])
+    poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
+    assert min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in poses) > 10.0
