@@ -71,6 +71,7 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, normals: np.ndarr
     Returns
     -------
     transformation : (4, 4) ndarray
+        `init` where either side has no points.
     fitness : float
         Share of the source paired at the end.
     rmse : float
@@ -81,8 +82,8 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, normals: np.ndarr
     source = np.ascontiguousarray(source, np.float64)
     target = np.ascontiguousarray(target, np.float64)
     normals = np.ascontiguousarray(normals, np.float64)
-    if len(source) == 0 or len(target) == 0:
-        raise ValueError(f"ICP needs points on both sides: {len(source)} source, {len(target)} target")
+    if len(source) == 0 or len(target) == 0:    # nothing to pair: the start, as Open3D gives it back
+        return np.array(init, np.float64), 0.0, 0.0, np.zeros((0, 2), np.int64)
     transformation, fitness, rmse, pairs = _icp(source, target, normals, float(distance),
                                                 np.ascontiguousarray(init, np.float64), float(kernel),
                                                 float(converged), int(iterations), GRID_CELLS_MAX)

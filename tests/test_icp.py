@@ -104,7 +104,16 @@ def test_points_out_of_reach_pair_with_nothing(box_corner):
     np.testing.assert_array_equal(transformation, np.eye(4))
 
 
-def test_an_empty_side_is_refused_with_both_counts(box_corner):
+def test_an_empty_side_pairs_nothing_and_gives_the_start_back_as_open3d_does(box_corner):
+    # `refine_pose` may be handed no scan points (a pose whose footprint the scan does not reach)
     target, normals = box_corner
-    with pytest.raises(ValueError, match="0 source, 3000 target"):
-        point_to_plane_icp(np.zeros((0, 3)), target, normals, 1.0, np.eye(4), 0.5, 1e-4, 30)
+    init = motion([1.0, 2.0, 3.0], [0.5, 0.0, -0.5])
+    for source, points, point_normals in ((np.zeros((0, 3)), target, normals),
+                                          (target[:10], np.zeros((0, 3)), np.zeros((0, 3)))):
+        transformation, fitness, rmse, pairs = point_to_plane_icp(source, points, point_normals, 1.0, init, 0.5,
+                                                                  1e-4, 30)
+        np.testing.assert_array_equal(transformation, init)
+        assert fitness == 0.0 and rmse == 0.0 and pairs.shape == (0, 2)
+    theirs = open3d_icp(np.zeros((0, 3)), target, normals, 1.0, init, 0.5, 1e-4, 30)
+    np.testing.assert_allclose(theirs[0], init)
+    assert theirs[1] == 0.0
