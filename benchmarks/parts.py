@@ -58,11 +58,12 @@ RIM_MM = 12.0
 # and read in it; 1800000 was reported on at 2faad00 (against 014f60f) at its end; 1900000 at 92e2f42 (against
 # 3c65ce4, 2026-12-24, the day's fifth session), its bracket misses read after; 2000000 at 4580748 (against
 # 555ef26, the same session); 2100000 at a5c6b4c (against 73f94db, the day's sixth session, with --sequences 5), its
-# misses read after; 2200000 is the next report's).
+# misses read after; 2200000 at f76c7cf (against 254d656, the same session, --sequences 5), its misses not read;
+# 2300000 is the next report's).
 # A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 2200000
+REPORT_SEED = 2300000
 
 
 @dataclass(frozen=True)
