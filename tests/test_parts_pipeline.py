@@ -1024,20 +1024,28 @@ def test_a_free_bracket_whose_best_views_leave_its_standing_leg_out_is_found_fur
     assert accepted and mssd(estimate.pose, truth, bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
 
 
+def the_only_accepted_pose_of_a_scan_with_no_pick(database, seed: int, index: int):
+    """Scan `index` of the bracket sequence of `seed`, located: it has no pick, and one pose was accepted (then
+    refused as a pick). Returns the locator, that pose, and how far it lies from the nearest part (MSSD, mm)."""
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, seed, index)
+    locator = Locator(database)
+    result = locator.locate(scene.scan)
+    assert result.picks == []
+    accepted = [search.estimate for search in result.searches if search.accepted]
+    assert len(accepted) == 1
+    poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
+    return locator, accepted[0], min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry)
+                                     for pose in poses)
+
+
 def test_a_doubtful_bracket_pose_that_explains_little_of_its_segment_is_no_pick(bracket_default_database):
     # development bracket seq03-0003 of seeds 1500000 (a sequence the benchmark does not run), simulated as the
     # benchmark does: no candidate gave a sure pose; the only one accepted was doubtful (shadowed, its outline
     # reached over), left most of its segment unexplained (`explanation_score` 0.04) and lay 30 mm from any part;
     # picked at 0.89, it was confidently wrong. Refused, the scan has no pick.
-    bracket = zoo_part("bracket")
-    scene = benchmark_sequence_scene(bracket, 1504000 + 3, 3)
-    locator = Locator(bracket_default_database)
-    result = locator.locate(scene.scan)
-    assert result.picks == []
-    accepted = [search.estimate for search in result.searches if search.accepted]
-    assert len(accepted) == 1 and locator.explains_little(accepted[0]) and accepted[0].explanation < 0.1
-    poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
-    assert min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in poses) > 20.0
+    locator, refused, off_mm = the_only_accepted_pose_of_a_scan_with_no_pick(bracket_default_database, 1504000 + 3, 3)
+    assert locator.explains_little(refused) and refused.explanation < 0.1 and off_mm > 20.0
 
 
 @pytest.mark.parametrize("seed, sequence", [(1604000, 7), (1504000, 0)])
@@ -1070,12 +1078,5 @@ def test_a_bracket_pose_the_scan_agrees_with_too_little_for_what_it_leaves_unexp
     # bracket seq03-0000 of seeds 2100000 (fresh for a report, then read), simulated as the benchmark does: a bracket
     # leaning on the bin's wall, its upper end in the wall's shadow; a view turned end for end fitted the face the
     # scan shows, 18 mm off, not doubtful, at 0.88, explaining 0.42 of its segment: confidently wrong
-    bracket = zoo_part("bracket")
-    scene = benchmark_sequence_scene(bracket, 2104000 + 3, 0)
-    locator = Locator(bracket_default_database)
-    result = locator.locate(scene.scan)
-    assert result.picks == []
-    accepted = [search.estimate for search in result.searches if search.accepted]
-    assert len(accepted) == 1 and locator.too_unsure(accepted[0]) and not locator.doubtful(accepted[0])
-    poses = [np.asarray(r["pose"]) for r in scene.truth["instances"]]
-    assert min(mssd(accepted[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in poses) > 10.0
+    locator, refused, off_mm = the_only_accepted_pose_of_a_scan_with_no_pick(bracket_default_database, 2104000 + 3, 0)
+    assert locator.too_unsure(refused) and not locator.doubtful(refused) and off_mm > 10.0
