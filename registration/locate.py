@@ -464,9 +464,9 @@ class Locator:
                 break
         # a pick that may lie under something and explains little of its segment is none, nor one the scan agrees
         # with too little for what it leaves unexplained
-        refused = [p for p in result.picks if self.explains_little(p) or self.too_unsure(p)]
-        result.rejected += refused
-        result.picks = [p for p in result.picks if not any(p is r for r in refused)]
+        found, result.picks = result.picks, []
+        for pick in found:
+            (result.rejected if self.explains_little(pick) or self.too_unsure(pick) else result.picks).append(pick)
         # top down as found, but a pick that may lie under something comes after those that do not
         result.picks.sort(key=self.rank)
         del result.picks[self.config.max_picks:]
