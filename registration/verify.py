@@ -203,12 +203,14 @@ class PosedModel:
     def hit_window(self, pose: np.ndarray, calibration: Calibration) -> tuple[slice, slice]:
         """The pixels a vertical ray may meet the model on at `pose`: those over its vertices' extent (the mesh
         lies within their hull), within `window`; a part lying long and thin fills a fraction of its circle's."""
+        def narrowed(limits: slice, coordinates_mm: np.ndarray, pitch_mm: float) -> slice:
+            low, high = coordinates_mm.min() / pitch_mm, coordinates_mm.max() / pitch_mm
+            return slice(max(limits.start, int(np.floor(low))),
+                         max(limits.start, min(limits.stop, int(np.ceil(high)) + 1)))
+
         rows, cols = self.window(pose, calibration)
-        x, y = self.vertices @ pose[0, :3] + pose[0, 3], self.vertices @ pose[1, :3] + pose[1, 3]
-        return (slice(max(rows.start, int(np.floor(y.min() / calibration.y_pitch_mm))),
-                      max(rows.start, min(rows.stop, int(np.ceil(y.max() / calibration.y_pitch_mm)) + 1))),
-                slice(max(cols.start, int(np.floor(x.min() / calibration.x_pitch_mm))),
-                      max(cols.start, min(cols.stop, int(np.ceil(x.max() / calibration.x_pitch_mm)) + 1))))
+        return (narrowed(rows, self.vertices @ pose[1, :3] + pose[1, 3], calibration.y_pitch_mm),
+                narrowed(cols, self.vertices @ pose[0, :3] + pose[0, 3], calibration.x_pitch_mm))
 
     def window(self, pose: np.ndarray, calibration: Calibration) -> tuple[slice, slice]:
         """The pixels the model can cover at `pose`: its bounding circle, clipped to the image."""
