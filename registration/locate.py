@@ -458,15 +458,10 @@ class Locator:
                 with timer("segment"):
                     self.look_for_rim(state)
             if estimate is not None:
-                (result.picks if accepted else result.rejected).append(estimate)
+                (result.picks if accepted and not self.refused(estimate) else result.rejected).append(estimate)
             state.set_aside(self.searched(candidate, estimate, accepted, score), self.config.source_margin_px)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
-        # a pick that may lie under something and explains little of its segment is none, nor one the scan agrees
-        # with too little for what it leaves unexplained
-        found, result.picks = result.picks, []
-        for pick in found:
-            (result.rejected if self.explains_little(pick) or self.too_unsure(pick) else result.picks).append(pick)
         # top down as found, but a pick that may lie under something comes after those that do not
         result.picks.sort(key=self.rank)
         del result.picks[self.config.max_picks:]
@@ -777,6 +772,15 @@ class Locator:
             return False, False, False, 0.0
         unexplained = pick.explanation is not None and not self.explains(pick.explanation)
         return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
+
+    def refused(self, pick: PoseEstimate) -> bool:
+        """Whether a pose accepted by the depth check is still no pick: doubtful and explaining little of its segment
+        (`explains_little`), or agreed with too little for what it leaves unexplained (`too_unsure`).
+
+        Refused where it is accepted, not after the candidates, the search goes on for a pick:
+        refused at the end, a pose that was not doubtful had ended the search (`max_picks`),
+        and the scan was left with no pick where a later candidate held a free part."""
+        return self.explains_little(pick) or self.too_unsure(pick)
 
     def explains_little(self, pick: PoseEstimate) -> bool:
         """Whether the pick is doubtful and its `explanation_score` below `min_doubtful_explanation`: the scan may

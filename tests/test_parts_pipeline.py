@@ -1073,10 +1073,24 @@ def test_the_last_bracket_standing_on_its_edge_is_picked_though_no_label_holds_i
     assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
 
 
-def test_a_bracket_pose_the_scan_agrees_with_too_little_for_what_it_leaves_unexplained_is_no_pick(
+def test_a_pose_agreed_with_too_little_for_what_it_leaves_unexplained_is_no_pick_and_the_search_goes_on(
         bracket_default_database):
     # bracket seq03-0000 of seeds 2100000 (fresh for a report, then read), simulated as the benchmark does: a bracket
     # leaning on the bin's wall, its upper end in the wall's shadow; a view turned end for end fitted the face the
-    # scan shows, 18 mm off, not doubtful, at 0.88, explaining 0.42 of its segment: confidently wrong
-    locator, refused, off_mm = the_only_accepted_pose_of_a_scan_with_no_pick(bracket_default_database, 2104000 + 3, 0)
-    assert locator.too_unsure(refused) and not locator.doubtful(refused) and off_mm > 10.0
+    # scan shows, far off, not doubtful, at 0.88, explaining 0.42 of its segment: confidently wrong. Refused after
+    # the candidates, it had ended the search (not doubtful, `max_picks` reached) with no pick: the free brackets
+    # further down were never searched
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 2104000 + 3, 0)
+    locator = Locator(bracket_default_database)
+    result = locator.locate(scene.scan)
+    first = result.searches[0]
+    assert first.accepted and locator.too_unsure(first.estimate) and not locator.doubtful(first.estimate)
+    parts = [(np.asarray(r["pose"]), r["pickable"]) for r in scene.truth["instances"]]
+    assert min(mssd(first.estimate.pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose, _ in parts) > 10.0
+    assert all(pick is not first.estimate for pick in result.picks)
+    # the search went on, and reached a free bracket
+    assert len(result.candidates) > 1
+    assert any(search.estimate is not None and search.candidate > 0
+               and min(mssd(search.estimate.pose, pose, bracket.mesh.vertices, bracket.symmetry)
+                       for pose, free in parts if free) < RIGHT_MSSD_MM for search in result.searches)
