@@ -90,6 +90,46 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, normals: np.ndarr
     return transformation, fitness, rmse, pairs
 
 
+class PointGrid:
+    """A uniform grid of fixed points (a model's surface, in its own frame), built once, for the distance from
+    each of many query points to its nearest point within a radius no larger than the grid's cell.
+
+    Parameters
+    ----------
+    points : (M, 3) ndarray
+    cell_mm : float
+        The least cell size, the largest radius the grid answers for (cells grow past it for a large part:
+        `GRID_CELLS_MAX`).
+    """
+
+    def __init__(self, points: np.ndarray, cell_mm: float):
+        self.points = np.ascontiguousarray(points, np.float64)
+        if len(self.points) == 0:
+            raise ValueError("PointGrid needs at least one point")
+        self.layout = _grid(self.points, float(cell_mm), GRID_CELLS_MAX)
+        self.cell_mm = float(self.layout[1])
+
+    def distances(self, queries: np.ndarray, radius: float) -> np.ndarray:
+        """(Q,) distance from each of `queries` (Q, 3) to its nearest point, ``inf`` where none lies within
+        `radius` (as scipy's ``cKDTree.query`` with ``distance_upper_bound`` has it). Each search starts from the
+        nearest point of the query before: queries in an order where neighbours follow each other go faster."""
+        if radius > self.cell_mm:
+            raise ValueError(f"radius {radius} mm is larger than the grid's cell ({self.cell_mm} mm)")
+        return _distances(np.ascontiguousarray(queries, np.float64), self.points, *self.layout, float(radius))
+
+
+@njit(cache=True, nogil=True)
+def _distances(queries, points, low, cell, dims, order, starts, radius):  # pragma: no cover - compiled
+    out = np.empty(len(queries))
+    guess = -1
+    for i in range(len(queries)):
+        j, d2 = _nearest(queries[i], points, low, cell, dims, order, starts, radius, guess)
+        out[i] = math.sqrt(d2) if j >= 0 else np.inf
+        if j >= 0:
+            guess = j
+    return out
+
+
 @njit(cache=True, nogil=True)
 def _grid(points, cell_min, cells_max):  # pragma: no cover - compiled
     """A uniform grid of `points`: its origin, cell size, cell counts, the points sorted by cell, and where each

@@ -23,7 +23,7 @@ from scanner.scan import Scan, ScanError, organized_points, pixel_coordinates
 from scanner.shadows import Camera, estimate_camera
 from scanner.spikes import SpikeConfig, continuous_components, remove_spikes, spikes_at_top
 
-from .metrics import mssd, rotation_error_deg
+from .metrics import mssd, rotation_distances_deg, rotation_error_deg
 from .pose import PoseEstimate
 from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose, slide_to_agree
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
@@ -41,6 +41,9 @@ TURNOVER_SAME_DEG = 1.0
 TURNOVERS_DISTINCT_DEG = 10.0
 # Vertices the ambiguity check measures a pose's difference at, at most.
 MAX_CHECK_POINTS = 500
+# Angles between templates this close to `RoughConfig.distinct_deg` are ties, decided by `rotation_error_deg`
+# (`Locator.rotation_distance`); the fast angles are within 1e-11 deg of it.
+ANGLE_TIE_DEG = 1e-6
 
 
 @dataclass(frozen=True)
@@ -1018,8 +1021,15 @@ class Locator:
         return verify_pose(state.heights, self.model, pose, state.calibration, self.config.verify, state.camera,
                            state.floor_mm)
 
-    def rotation_distance(self, a: np.ndarray, b: np.ndarray) -> float:
-        return rotation_error_deg(a, b, self.symmetry)
+    def rotation_distance(self, a: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """Angles from rotation `a` to each of `others` (C, 3, 3), up to the part's symmetry, for `rough.distinct`:
+        by `rotation_distances_deg`, and where one lies within `ANGLE_TIE_DEG` of `RoughConfig.distinct_deg` by
+        `rotation_error_deg`: on a sampling grid many pairs of templates lie exactly that far apart, and the
+        numbers that decide those ties are the ones that always did (the same hypotheses)."""
+        angles = rotation_distances_deg(a, others, self.symmetry)
+        for i in np.nonzero(np.abs(angles - self.config.rough.distinct_deg) < ANGLE_TIE_DEG)[0]:
+            angles[i] = rotation_error_deg(a, others[i], self.symmetry)
+        return angles
 
 
 class StageTimer:

@@ -5,6 +5,7 @@ symmetry, poses that differ by a symmetry rotation are the same physical pose, a
 errors are taken to the nearest equivalent.
 
 - `rotation_error_deg`: geodesic angle between two rotations (up to symmetry);
+  `rotation_distances_deg` from one to many, for the search;
 - `axis_error_deg`: angle between the symmetry axes, for axially symmetric parts
   (the thesis's bolt: all a gripper needs);
 - `translation_error_mm`: distance between the model origins;
@@ -81,6 +82,30 @@ def axis_error_deg(estimate: np.ndarray, truth: np.ndarray, symmetry: Symmetry |
     if symmetry is not None and symmetry.dihedral:  # upside down is the same part
         angle = min(angle, 180.0 - angle)
     return angle
+
+
+def rotation_distances_deg(rotation: np.ndarray, others: np.ndarray, symmetry: Symmetry | None = None) -> np.ndarray:
+    """(C,) angles from `rotation` (3 x 3, or a 4 x 4 pose) to each of `others` (C, 3, 3) up to symmetry, as
+    `rotation_error_deg` has them (`axis_error_deg` for a continuous symmetry), many at once, for the search's
+    thresholds.
+
+    The angle comes from the trace of the relative rotation (``arccos((tr - 1) / 2)``), which
+    loses precision near 0 and 180 degrees: within 1e-6 deg of `rotation_error_deg` elsewhere,
+    and a few thousandths of a degree near them, where no threshold lies. Reported errors are
+    `rotation_error_deg`'s.
+    """
+    r = np.asarray(rotation, float)[:3, :3]
+    others = np.asarray(others, float).reshape(-1, *np.shape(others)[-2:])[:, :3, :3]
+    if symmetry is not None and symmetry.continuous:
+        axis = np.asarray(symmetry.axis, float)
+        a = r @ axis
+        b = others @ axis
+        cosine = (b @ a) / (np.linalg.norm(b, axis=1) * np.linalg.norm(a))
+        angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        return np.minimum(angle, 180.0 - angle) if symmetry.dihedral else angle
+    # trace(R^T O S) for every symmetry S: the largest is the nearest equivalent
+    traces = np.einsum("cik,gki->cg", r.T @ others, symmetry_rotations(symmetry))
+    return np.degrees(np.arccos(np.clip((traces.max(axis=1) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def translation_error_mm(estimate: np.ndarray, truth: np.ndarray) -> float:

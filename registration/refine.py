@@ -24,10 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .icp import point_to_plane_icp
+from .icp import PointGrid, point_to_plane_icp
 
 # Scan points the spin search compares at most.
 SPIN_POINTS = 300
@@ -135,7 +134,13 @@ class ModelSurface:
         self.points = np.asarray(points, float)      # plain arrays: trimesh's tracked ones cost a call per slice
         self.normals = np.asarray(mesh.face_normals, float)[faces]
         self.radius_mm = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        self.tree = cKDTree(self.points)
+        self._grids: dict[float, PointGrid] = {}
+
+    def grid(self, radius_mm: float) -> PointGrid:
+        """The points' grid for nearest points within `radius_mm` (built once per radius)."""
+        if radius_mm not in self._grids:
+            self._grids[radius_mm] = PointGrid(self.points, radius_mm)
+        return self._grids[radius_mm]
 
     def facing(self, rotation: np.ndarray, facing_deg: float) -> np.ndarray:
         """Indices of the points whose normal, turned by `rotation`, faces the scanner (+z)."""
@@ -213,7 +218,7 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     The database's orientation sampling may leave out a turn about an axis the part is
     only nearly symmetric about (the bolt's hex head); this tries the turns
     `angles_deg` and keeps the one whose model surface lies closest to the scan points
-    (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query.
+    (distances truncated at `tolerance_mm`). All turns are tried in one nearest-point query (`icp.PointGrid`).
     """
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     if len(scan_points) > SPIN_POINTS:  # an even subset says as much about the turn
@@ -222,9 +227,11 @@ def best_spin(scan_points: np.ndarray, pose: np.ndarray, surface: ModelSurface, 
     inverse = np.linalg.inv(pose)
     local = scan_points @ inverse[:3, :3].T + inverse[:3, 3]                             # model frame
     # turning the model by S is turning the scan points by S^T in the model frame
-    turned = np.einsum("tji,nj->tni", turns, local)
-    distance, _ = surface.tree.query(turned.reshape(-1, 3), distance_upper_bound=tolerance_mm)
-    cost = np.minimum(distance, tolerance_mm).reshape(len(turns), -1) ** 2
+    # a point's turns one after the other: each lies near the one before (`PointGrid.distances`)
+    turned = np.einsum("tji,nj->nti", turns, local)
+    distance = surface.grid(tolerance_mm).distances(turned.reshape(-1, 3), tolerance_mm)
+    # each turn's costs contiguous: their mean is summed as it was with the turns first (the same numbers)
+    cost = np.ascontiguousarray(np.minimum(distance, tolerance_mm).reshape(-1, len(turns)).T) ** 2
     best = turns[int(np.argmin(cost.mean(axis=1)))]
     result = pose.copy()
     result[:3, :3] = pose[:3, :3] @ best

@@ -716,8 +716,9 @@ def rough_poses(heights: np.ndarray, valid: np.ndarray, candidate: np.ndarray, i
     calibration : Calibration
     config : RoughConfig
     distance : callable, optional
-        ``distance(R1, R2) -> degrees`` between two rotations up to the part's
-        symmetry, to keep only distinct hypotheses.
+        ``distance(R, others) -> degrees`` from a rotation to each of others (C, 3, 3),
+        up to the part's symmetry (`metrics.rotation_distances_deg`), to keep only
+        distinct hypotheses.
     ranking : (ranked, corners), optional
         Step 1's answer for these very inputs (`coarse_ranking`), made already for at
         least `config.refine_count` templates: its first `refine_count` are re-scored.
@@ -934,9 +935,9 @@ def footprint_error(pixels: TemplatePixels, window: SearchWindow, placed: np.nda
     The depth error is a robust mean: the offset between scan and template starts at the
     mean residual over the inner pixels the scan shows and is pulled `TRUNCATION_ROUNDS`
     times toward the bulk by clipped means, each residual counting at most `robust_mm`.
-    Two compiled passes read the pixels (`gather_residuals`) and make the error of them
-    (`truncated_error`); between them numpy sums the float32 residuals, as it always did,
-    so that every number is the same to the bit (tests/test_rough.py).
+    One compiled pass per placement reads its pixels and makes the error of them
+    (`placement_errors`), in numpy's order and precision: every number is the one the
+    numpy version made, to the bit (tests/test_rough.py).
 
     Returns
     -------
@@ -947,51 +948,77 @@ def footprint_error(pixels: TemplatePixels, window: SearchWindow, placed: np.nda
     r, c = placed[..., 0], placed[..., 1]
     h, w = shape
     in_box = table[r + h, c + w] - table[r, c + w] - table[r + h, c] + table[r, c]
-    residual, weight, inner, overlap, shared = gather_residuals(
+    return placement_errors(
         pixels.rows, pixels.cols, pixels.used, pixels.inner, pixels.depth, np.ascontiguousarray(placed, np.int64),
-        window.heights.ravel(), window.valid.ravel(), window.candidate.ravel(), window.heights.shape[1])
-    count = np.maximum(inner, 1)
-    offset = (weight * residual).sum(axis=-1) / count
-    return truncated_error(residual, weight, offset, count, inner, overlap, shared, in_box,
-                           pixels.used.sum(axis=1), np.float32(-1.0 if robust_mm is None else robust_mm),
-                           robust_mm is not None, TRUNCATION_ROUNDS, float(min_coverage), float(min_iou),
-                           MIN_OVERLAP_PX)
+        window.heights.ravel(), window.valid.ravel(), window.candidate.ravel(), window.heights.shape[1], in_box,
+        pixels.used.sum(axis=1), np.float32(-1.0 if robust_mm is None else robust_mm), robust_mm is not None,
+        TRUNCATION_ROUNDS, float(min_coverage), float(min_iou), MIN_OVERLAP_PX)
 
 
-@njit(cache=True, nogil=True)
-def gather_residuals(rows, cols, used, inner, depth, placed, heights, valid, candidate,
-                     width):  # pragma: no cover - compiled
-    """Template i's footprint pixels at placement (i, s): the float32 residuals (scan less template) and weights
-    (1 on the inner pixels the scan shows), and per placement the inner pixels compared, the footprint pixels the
-    scan shows and those of the candidate."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def placement_errors(rows, cols, used, inner, depth, placed, heights, valid, candidate, width, in_box, footprint,
+                     limit, truncate, rounds, min_coverage, min_iou, min_overlap):  # pragma: no cover - compiled
+    """``rms / IoU`` of template i at placement (i, s) (see `footprint_error`). Its footprint pixels are read
+    once into the placement's own buffers: the float32 residuals (scan less template) and weights (1 on the inner
+    pixels the scan shows), the pixels compared, the footprint pixels the scan shows and those of the candidate;
+    then the offset (numpy's float32 sum of the weighted residuals, over the count), the truncation rounds and
+    the rms in float64, each sum numpy's (`pairwise_sum`)."""
     n, m, length = placed.shape[0], placed.shape[1], rows.shape[1]
-    residual = np.empty((n, m, length), np.float32)
-    weight = np.zeros((n, m, length), np.float32)
-    compared = np.zeros((n, m), np.int64)
-    overlap = np.zeros((n, m), np.int64)
-    shared = np.zeros((n, m), np.int64)
+    error = np.empty((n, m), np.float64)
+    residual = np.empty(length, np.float32)
+    weight = np.empty(length, np.float32)
+    weighted = np.empty(length, np.float32)
+    terms = np.empty(length, np.float64)
+    low, high, squared_limit = np.float64(-limit), np.float64(limit), np.float64(limit * limit)
     for i in range(n):
+        covered = footprint[i] if footprint[i] > 1 else 1
         for j in range(m):
             top, left = placed[i, j, 0], placed[i, j, 1]
+            compared, overlap, shared = 0, 0, 0
             for p in range(length):
                 k = (top + rows[i, p]) * width + left + cols[i, p]
-                residual[i, j, p] = np.float32(heights[k] - np.float64(depth[i, p]))
+                residual[p] = np.float32(heights[k] - np.float64(depth[i, p]))
+                weight[p] = 0.0
                 if used[i, p]:
                     if candidate[k]:
-                        shared[i, j] += 1
+                        shared += 1
                     if valid[k]:
-                        overlap[i, j] += 1
+                        overlap += 1
                         if inner[i, p]:
-                            weight[i, j, p] = 1.0
-                            compared[i, j] += 1
-    return residual, weight, compared, overlap, shared
+                            weight[p] = 1.0
+                            compared += 1
+                weighted[p] = weight[p] * residual[p]
+            count = compared if compared > 1 else 1
+            mean = np.float64(pairwise_sum(weighted, 0, length)) / count
+            if truncate:
+                for _ in range(rounds):
+                    for p in range(length):
+                        d = np.float64(residual[p]) - mean
+                        terms[p] = np.float64(weight[p]) * min(max(d, low), high)
+                    mean += pairwise_sum(terms, 0, length) / count
+            for p in range(length):
+                d = np.float64(residual[p]) - mean
+                square = d * d
+                if truncate:
+                    square = min(square, squared_limit)
+                terms[p] = np.float64(weight[p]) * square
+            rms = np.sqrt(pairwise_sum(terms, 0, length) / count)
+            union = overlap + in_box[i, j] - shared
+            iou = shared / (union if union > 1 else 1)
+            coverage = overlap / covered
+            if coverage >= min_coverage and iou > min_iou and compared >= min_overlap:
+                error[i, j] = rms / (iou if iou > 1e-6 else 1e-6)
+            else:
+                error[i, j] = np.inf
+    return error
 
 
 @njit(cache=True, nogil=True)
 def block_sum(values, first, count):  # pragma: no cover - compiled
-    """numpy's sum of at most `PAIRWISE_BLOCK` float64 values: one by one below eight, else eight accumulators."""
+    """numpy's sum of at most `PAIRWISE_BLOCK` values (float32 or float64, summed in their own precision): one by
+    one below eight, else eight accumulators."""
     if count < 8:
-        total = 0.0
+        total = values.dtype.type(0)
         for i in range(count):
             total += values[first + i]
         return total
@@ -1010,14 +1037,15 @@ def block_sum(values, first, count):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def pairwise_sum(values, first, count):  # pragma: no cover - compiled
-    """``values[first:first + count].sum()`` of a float64 array, summed as numpy sums it, so that the total is
-    numpy's to the bit: a run longer than `PAIRWISE_BLOCK` is the sum of its two halves (the first a multiple
-    of eight long), each summed so. numba does not cache recursive functions safely: the halving is a loop
-    over a stack of runs, and the halves' sums are added as the recursion would add them."""
+    """``values[first:first + count].sum()`` of a float32 or float64 array, summed as numpy sums it (in the
+    array's precision), so that the total is numpy's to the bit: a run longer than `PAIRWISE_BLOCK` is the sum
+    of its two halves (the first a multiple of eight long), each summed so. numba does not cache recursive
+    functions safely: the halving is a loop over a stack of runs, and the halves' sums are added as the
+    recursion would add them."""
     starts = np.empty(PAIRWISE_STACK, np.int64)
     lengths = np.empty(PAIRWISE_STACK, np.int64)
     joins = np.empty(PAIRWISE_STACK, np.bool_)
-    sums = np.empty(PAIRWISE_STACK, np.float64)
+    sums = np.empty(PAIRWISE_STACK, values.dtype)
     starts[0], lengths[0], joins[0] = first, count, False
     top, done = 1, 0
     while top > 0:
@@ -1037,41 +1065,6 @@ def pairwise_sum(values, first, count):  # pragma: no cover - compiled
             starts[top + 2], lengths[top + 2], joins[top + 2] = start, half, False
             top += 3
     return sums[0]
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def truncated_error(residual, weight, offset, count, inner, overlap, shared, in_box, footprint, limit, truncate,
-                    rounds, min_coverage, min_iou, min_overlap):  # pragma: no cover - compiled
-    """``rms / IoU`` from the gathered residuals (see `footprint_error`), in numpy's order and precision."""
-    n, m, length = residual.shape
-    error = np.empty((n, m), np.float64)
-    terms = np.empty(length, np.float64)
-    low, high, squared_limit = np.float64(-limit), np.float64(limit), np.float64(limit * limit)
-    for i in range(n):
-        covered = footprint[i] if footprint[i] > 1 else 1
-        for j in range(m):
-            mean = offset[i, j]
-            if truncate:
-                for _ in range(rounds):
-                    for p in range(length):
-                        d = np.float64(residual[i, j, p]) - mean
-                        terms[p] = np.float64(weight[i, j, p]) * min(max(d, low), high)
-                    mean += pairwise_sum(terms, 0, length) / count[i, j]
-            for p in range(length):
-                d = np.float64(residual[i, j, p]) - mean
-                square = d * d
-                if truncate:
-                    square = min(square, squared_limit)
-                terms[p] = np.float64(weight[i, j, p]) * square
-            rms = np.sqrt(pairwise_sum(terms, 0, length) / count[i, j])
-            union = overlap[i, j] + in_box[i, j] - shared[i, j]
-            iou = shared[i, j] / (union if union > 1 else 1)
-            coverage = overlap[i, j] / covered
-            if coverage >= min_coverage and iou > min_iou and inner[i, j] >= min_overlap:
-                error[i, j] = rms / (iou if iou > 1e-6 else 1e-6)
-            else:
-                error[i, j] = np.inf
-    return error
 
 
 def placement_hypothesis(db: TemplateDatabase, window: SearchWindow, k: int, corner: np.ndarray,
@@ -1103,8 +1096,8 @@ def distinct(placements: list[tuple[int, np.ndarray]], rotations: np.ndarray, di
     """Step 3: the best `top_k` placements whose templates' orientations differ by `distinct_deg` or more."""
     chosen: list[tuple[int, np.ndarray]] = []
     for k, corner in placements:
-        if distance is not None and any(
-                distance(rotations[k], rotations[other]) < config.distinct_deg for other, _ in chosen):
+        if distance is not None and chosen and bool(
+                np.any(distance(rotations[k], rotations[[other for other, _ in chosen]]) < config.distinct_deg)):
             continue
         chosen.append((k, corner))
         if len(chosen) == config.top_k:
@@ -1245,7 +1238,7 @@ def sparse_placement_error(inner_start, inner_pixels, inner_depth, inner_depth2,
 
     Unlike `masked_ncc`, a flat template or patch is scored: its depth error is defined
     (the spread of the other side) though its NCC is not, and the fine search scores it
-    so (`truncated_error`). Guarded as NCC is, a view whose top is level (a bolt standing
+    so (`placement_errors`). Guarded as NCC is, a view whose top is level (a bolt standing
     upright, a washer lying flat) passed only where float32 rounding left its variance
     above zero: with the depths about their mean it never did, and a standing bolt was
     picked from the view 5 deg off, 0.63 mm off, not from its own (development

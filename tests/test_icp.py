@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from registration.icp import point_to_plane_icp
+from registration.icp import PointGrid, point_to_plane_icp
 
 
 def motion(rotvec_deg, translation) -> np.ndarray:
@@ -117,3 +117,26 @@ def test_an_empty_side_pairs_nothing_and_gives_the_start_back_as_open3d_does(box
     theirs = open3d_icp(np.zeros((0, 3)), target, normals, 1.0, init, 0.5, 1e-4, 30)
     np.testing.assert_allclose(theirs[0], init)
     assert theirs[1] == 0.0
+
+
+@pytest.mark.parametrize("radius", [0.3, 1.0, 2.0])
+def test_a_point_grid_gives_the_kd_trees_distances_within_its_radius(box_corner, radius):
+    from scipy.spatial import cKDTree
+
+    target = box_corner[0]
+    grid = PointGrid(target, 2.0)
+    rng = np.random.default_rng(5)
+    queries = target[rng.choice(len(target), 2000)] + rng.normal(0.0, 1.0, (2000, 3))     # near it and far
+    expected, _ = cKDTree(target).query(queries, distance_upper_bound=radius)
+    found = grid.distances(queries, radius)
+    np.testing.assert_array_equal(np.isinf(found), np.isinf(expected))
+    assert np.isfinite(found).sum() > 100
+    np.testing.assert_allclose(found[np.isfinite(found)], expected[np.isfinite(expected)], rtol=0, atol=1e-12)
+
+
+def test_a_point_grid_refuses_a_radius_past_its_cell_and_an_empty_set(box_corner):
+    grid = PointGrid(box_corner[0], 1.0)
+    with pytest.raises(ValueError, match="larger than the grid's cell"):
+        grid.distances(np.zeros((1, 3)), grid.cell_mm + 0.5)
+    with pytest.raises(ValueError, match="at least one point"):
+        PointGrid(np.zeros((0, 3)), 1.0)

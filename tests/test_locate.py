@@ -287,3 +287,19 @@ def test_a_scan_with_no_pick_sure_of_being_free_looks_further_down(bolt, locator
     else:
         assert alone.picks[0].pose[0, 3] < 50.0                            # without: the doubtful one
 
+
+
+def test_the_search_s_rotation_distances_are_the_reported_errors_exactly_where_they_tie_with_distinct_deg(
+        database, locator):
+    # on the thesis's grid of views many pairs lie exactly `distinct_deg` apart: there the fast angles (by the trace)
+    # are replaced by `rotation_error_deg`'s, whose numbers decided those ties before (the same hypotheses kept)
+    from registration.metrics import rotation_error_deg
+
+    rotations = database.rotations
+    first = rotations[0]
+    angles = locator.rotation_distance(first, rotations)
+    exact = np.array([rotation_error_deg(first, other, database.symmetry) for other in rotations])
+    np.testing.assert_allclose(angles, exact, rtol=0, atol=1e-9)
+    tied = np.abs(exact - locator.config.rough.distinct_deg) < 1e-6
+    assert tied.sum() >= 10
+    np.testing.assert_array_equal(angles[tied], exact[tied])

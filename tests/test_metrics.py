@@ -19,6 +19,7 @@ from registration.metrics import (
     axis_error_deg,
     mssd,
     pose_errors,
+    rotation_distances_deg,
     rotation_error_deg,
     symmetry_rotations,
     translation_error_mm,
@@ -126,6 +127,28 @@ def test_a_rounded_pose_has_no_error_against_itself():
     worst_rotation = max(rotation_error_deg(r, r) for r in rotations)
     assert worst_axis < 1e-3 and worst_rotation < 1e-3
 
+
+
+
+@pytest.mark.parametrize("symmetry", [None, FOURFOLD_Z, Symmetry(Z.copy(), order=6, flip_axis=X.copy()), ROUND_Z,
+                                      Symmetry(Z.copy(), order=0, flip_axis=X.copy())],
+                         ids=["none", "fourfold", "hexagonal with a flip", "round", "round with a flip"])
+def test_rotation_distances_from_one_to_many_are_rotation_errors(symmetry):
+    # the search's distances (by the trace, many at once) are the reported errors', far from and near the rotation
+    rng = np.random.default_rng(3)
+    rotation = Rotation.random(random_state=3).as_matrix()
+    far = Rotation.random(50, random_state=4).as_matrix()
+    near = (Rotation.from_matrix(rotation) * Rotation.from_rotvec(rng.normal(0, 0.05, (50, 3)))).as_matrix()
+    for others in (far, near):
+        distances = rotation_distances_deg(pose(rotation), others, symmetry)
+        assert distances.shape == (50,)
+        np.testing.assert_allclose(distances, [rotation_error_deg(rotation, o, symmetry) for o in others],
+                                   atol=ANGLE_TOL)
+    # a half turn about the axis is nothing to a part symmetric about it, 180 degrees to one without symmetry
+    turned = rotation @ rot(Z, 180.0)
+    expected = 180.0 if symmetry is None else 0.0
+    np.testing.assert_allclose(rotation_distances_deg(rotation, turned[None], symmetry), [expected],
+                               atol=0.01)
 
 # --------------------------------------------------------------------------- symmetry_rotations
 @pytest.mark.parametrize("symmetry, count", [(None, 1), (Symmetry(Z.copy(), 1), 1), (Symmetry(Z.copy(), 2), 2),

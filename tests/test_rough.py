@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from database.build import DatabaseConfig, build_database
 from database.render import lowest_z
 from registration.locate import LocateConfig
-from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
+from registration.metrics import axis_error_deg, rotation_distances_deg, rotation_error_deg, translation_error_mm
 from registration.rough import (EDGE_BLOCKS_MAX_SHARE, RoughConfig, SearchWindow, TemplateIndex, TemplateStack,
                                 coarse_search, coarse_templates, distinct, fine_search, inner_masks, masked_ncc,
                                 numpy_placement_error, placement_error, placement_hypothesis, pool, rough_poses,
@@ -270,7 +270,7 @@ def _rx(deg):
 def test_distinct_drops_a_placement_close_to_a_better_one():
     rotations = np.array([np.eye(3), _rx(5.0), _rx(30.0), _rx(33.0), _rx(60.0)])
     placements = [(k, np.array([float(k), 0.0])) for k in (0, 1, 2, 3, 4)]
-    chosen = distinct(placements, rotations, rotation_error_deg, RoughConfig(distinct_deg=10.0, top_k=6))
+    chosen = distinct(placements, rotations, rotation_distances_deg, RoughConfig(distinct_deg=10.0, top_k=6))
     assert [k for k, _ in chosen] == [0, 2, 4]
     np.testing.assert_array_equal(chosen[1][1], [2.0, 0.0])   # corners travel with their templates
 
@@ -279,7 +279,7 @@ def test_distinct_keeps_order_and_stops_at_top_k():
     rotations = np.array([_rx(a) for a in (0.0, 20.0, 40.0, 60.0)])
     placements = [(k, np.zeros(2)) for k in (3, 1, 2, 0)]
     config = RoughConfig(distinct_deg=10.0, top_k=2)
-    assert [k for k, _ in distinct(placements, rotations, rotation_error_deg, config)] == [3, 1]
+    assert [k for k, _ in distinct(placements, rotations, rotation_distances_deg, config)] == [3, 1]
     # without a distance every placement is distinct
     assert [k for k, _ in distinct(placements, rotations, None, RoughConfig(top_k=6))] == [3, 1, 2, 0]
 
@@ -348,7 +348,7 @@ def test_rough_poses_find_a_bolt_at_a_grid_pose(bolt, database, index, x_deg, z_
     pose, heights, valid, candidate, calibration = _scan_at_grid_pose(bolt, database, k, IVC3DConfig(), seed=4)
     config = LocateConfig.for_database(database).rough
     hypotheses = rough_poses(heights, valid, candidate, index, calibration, config,
-                             distance=lambda a, b: rotation_error_deg(a, b, database.symmetry))
+                             distance=lambda a, b: rotation_distances_deg(a, b, database.symmetry))
     assert 1 <= len(hypotheses) <= config.top_k
     best = hypotheses[0]
     assert axis_error_deg(best.pose, pose) < 5.0
@@ -423,7 +423,7 @@ def test_rough_poses_find_a_bolt_on_a_noise_free_scan(bolt, database, index):
                                                                       seed=4)
     config = LocateConfig.for_database(database).rough
     best = rough_poses(heights, valid, candidate, index, calibration, config,
-                       distance=lambda a, b: rotation_error_deg(a, b, database.symmetry))[0]
+                       distance=lambda a, b: rotation_distances_deg(a, b, database.symmetry))[0]
     assert axis_error_deg(best.pose, pose) < 5.0
     assert translation_error_mm(best.pose, pose) < 1.0
 
@@ -628,7 +628,7 @@ def test_one_coarse_ranking_serves_a_search_and_a_wider_one(bolt, database, inde
     config = LocateConfig.for_database(database).rough
 
     def distance(a, b):
-        return rotation_error_deg(a, b, database.symmetry)
+        return rotation_distances_deg(a, b, database.symmetry)
 
     ranking = coarse_ranking(heights, valid, candidate, index, calibration, replace(config, refine_count=64))
     searched = replace(config, refine_count=count)
