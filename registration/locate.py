@@ -86,6 +86,10 @@ class LocateConfig:
         the six distinct best of the 64, 96-177 deg off, all refused; the nearest to the
         truth came tenth and, refined, landed 0.6 mm from it at 0.98: the only free bracket).
         Each costs a refinement of a search that failed so far.
+    explanation_tie : float
+        Refined poses of one grouping whose `explanation_score` lies within this of the
+        highest explain it alike: of those, the one the scan agrees with most wins
+        (`Locator.best_refined`).
     max_picks : int
         Picks returned at most. A pick something may lie on (see `Locator.doubtful`)
         does not end the search: a free part further down comes first if there is one.
@@ -163,6 +167,7 @@ class LocateConfig:
     doubt_candidates: int = 2
     retry_refine_count: int = 64
     piece_top_k: int = 12
+    explanation_tie: float = 0.01
     max_picks: int = 1
     min_doubtful_explanation: float = 0.25
     min_unexplaining_confidence: float = 0.9
@@ -661,15 +666,15 @@ class Locator:
                           explaining_more_than: float | None = None) -> tuple[PoseEstimate | None, bool, float]:
         """Refine the hypotheses and keep the one the scan agrees with best.
 
-        Best is accepted first, then the highest `explanation_score`, then the least ICP
-        residual. A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
+        Best is accepted first, then the highest `explanation_score`, within a tie (see
+        `best_refined`). A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
         the hypotheses; given `explaining_more_than`, only one whose score is higher (the
         search for a pose that explains more than one found already, which a pose sure but
         explaining no more would end short of it). Returns the best estimate, whether it is
         accepted, and its score; the templates refined are added to `tried`, if given.
         """
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
-        best, best_key = None, None
+        refined_poses = []
         for hypothesis in hypotheses:
             points = self.source_points(state, hypothesis.pose)
             if len(points) < MIN_SOURCE_POINTS:
@@ -682,16 +687,33 @@ class Locator:
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
                                     verdict.footprint, overhung=verdict.overhung)
-            key = (verdict.accepted, explanation_score(verdict, judged), -refined.rmse_mm)
-            estimate.explanation = key[1]
-            if best_key is None or key > best_key:
-                best, best_key = estimate, key
+            estimate.explanation = explanation_score(verdict, judged)
+            refined_poses.append((estimate, verdict.accepted))
             if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence \
-                    and (explaining_more_than is None or key[1] > explaining_more_than):
+                    and (explaining_more_than is None or estimate.explanation > explaining_more_than):
                 break  # the scan agrees with it so well that no other hypothesis can do better
-        if best_key is None:
+        if not refined_poses:
             return None, False, -np.inf
-        return best, bool(best_key[0]), best_key[1]
+        best, accepted = self.best_refined(refined_poses)
+        return best, bool(accepted), best.explanation
+
+    def best_refined(self, refined_poses: list[tuple[PoseEstimate, bool]]) -> tuple[PoseEstimate, bool]:
+        """Of refined poses (estimate, accepted), in the order refined: accepted first; of those, the ones whose
+        `explanation_score` lies within `explanation_tie` of the highest; of those, the one the scan agrees with
+        most, then the higher score, then the least ICP residual (the first refined of equals).
+
+        Scores a few pixels apart are noise, and the scan's agreement over the pose's own
+        footprint tells them apart: a lone nut lying flat, its turn about the vertical seen
+        only in its outline, was refined from five views; three landed 0.15-0.30 mm from
+        it at 0.968-0.969, one turned 13 deg at 0.961 explained 0.2 % more of its segment
+        (0.752 against 0.750: a pixel of 644) and was picked, 2.2 mm off (development nut
+        seq04-0007 of seeds 2200000).
+        """
+        accepted = any(ok for _, ok in refined_poses)
+        pool = [estimate for estimate, ok in refined_poses if ok == accepted]
+        highest = max(estimate.explanation for estimate in pool)
+        tied = [estimate for estimate in pool if estimate.explanation >= highest - self.config.explanation_tie]
+        return max(tied, key=lambda e: (e.confidence, e.explanation, -e.rmse_mm)), accepted
 
     def explains(self, score: float) -> bool:
         """Whether a pose whose `explanation_score` is `score` explains its grouping as the depth check asks of its
