@@ -695,12 +695,14 @@ class Locator:
         if not refined_poses:
             return None, False, -np.inf
         best, accepted = self.best_refined(refined_poses)
-        return best, bool(accepted), best.explanation
+        return best, accepted, best.explanation
 
     def best_refined(self, refined_poses: list[tuple[PoseEstimate, bool]]) -> tuple[PoseEstimate, bool]:
         """Of refined poses (estimate, accepted), in the order refined: accepted first; of those, the ones whose
         `explanation_score` lies within `explanation_tie` of the highest; of those, the one the scan agrees with
-        most, then the higher score, then the least ICP residual (the first refined of equals).
+        most, then the higher score, then the least ICP residual (the first refined of equals). Where none is
+        accepted, the highest score, then the least residual: the refused pose stands for the candidate (its
+        footprint set aside, `searched`), and which of two refused poses does was left as it was.
 
         Scores a few pixels apart are noise, and the scan's agreement over the pose's own
         footprint tells them apart: a lone nut lying flat, its turn about the vertical seen
@@ -709,11 +711,12 @@ class Locator:
         (0.752 against 0.750: a pixel of 644) and was picked, 2.2 mm off (development nut
         seq04-0007 of seeds 2200000).
         """
-        accepted = any(ok for _, ok in refined_poses)
-        pool = [estimate for estimate, ok in refined_poses if ok == accepted]
+        pool = [estimate for estimate, ok in refined_poses if ok]
+        if not pool:
+            return max((estimate for estimate, _ in refined_poses), key=lambda e: (e.explanation, -e.rmse_mm)), False
         highest = max(estimate.explanation for estimate in pool)
         tied = [estimate for estimate in pool if estimate.explanation >= highest - self.config.explanation_tie]
-        return max(tied, key=lambda e: (e.confidence, e.explanation, -e.rmse_mm)), accepted
+        return max(tied, key=lambda e: (e.confidence, e.explanation, -e.rmse_mm)), True
 
     def explains(self, score: float) -> bool:
         """Whether a pose whose `explanation_score` is `score` explains its grouping as the depth check asks of its

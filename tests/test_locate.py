@@ -303,3 +303,27 @@ def test_the_search_s_rotation_distances_are_the_reported_errors_exactly_where_t
     tied = np.abs(exact - locator.config.rough.distinct_deg) < 1e-6
     assert tied.sum() >= 10
     np.testing.assert_array_equal(angles[tied], exact[tied])
+
+
+def _refined(confidence, explanation, rmse_mm=0.2, template=0):
+    from registration.pose import PoseEstimate
+
+    return PoseEstimate(np.eye(4), np.eye(4), 0.5, 0.9, rmse_mm, confidence, template, explanation=explanation)
+
+
+def test_of_refined_poses_explaining_alike_the_one_the_scan_agrees_with_most_wins(locator):
+    # development nut seq04-0007 of seeds 2200000: three poses 0.15-0.30 mm from the nut at 0.968-0.969 and one
+    # turned 13 deg at 0.961 that explained a pixel more (0.752 against 0.750); it was picked
+    right = [_refined(0.968, 0.750, template=1), _refined(0.969, 0.749, template=3), _refined(0.968, 0.750, 0.3, 10)]
+    turned = _refined(0.961, 0.752, template=7)
+    best, accepted = locator.best_refined([(e, True) for e in right] + [(turned, True)])
+    assert accepted and best.template == 3
+    # a score higher by more than the tie still wins, whatever the agreement
+    explains_more = _refined(0.95, 0.750 + locator.config.explanation_tie + 0.005, template=5)
+    assert locator.best_refined([(e, True) for e in right] + [(explains_more, True)])[0].template == 5
+    # accepted first; of equals, the least residual, then the first refined
+    refused = _refined(0.99, 0.9, template=8)
+    assert locator.best_refined([(refused, False), (turned, True)]) == (turned, True)
+    assert locator.best_refined([(refused, False)]) == (refused, False)
+    ties = [_refined(0.97, 0.8, 0.3, 20), _refined(0.97, 0.8, 0.2, 21), _refined(0.97, 0.8, 0.2, 22)]
+    assert locator.best_refined([(e, True) for e in ties])[0].template == 21
