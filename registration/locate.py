@@ -425,7 +425,8 @@ class Locator:
                     self.remove_spikes_at_top(state)
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
                                             state.unsegmented(), self.config.spikes.max_spike_px,
-                                            centred={c.peak for c in result.candidates})
+                                            centred={c.peak for c in result.candidates},
+                                            floor_mm=self.floor_top(state))
             if candidate is None or self.on_the_floor(state, candidate):
                 break
             result.candidates.append(candidate)
@@ -859,9 +860,13 @@ class Locator:
             return estimate.footprint
         return candidate.mask | estimate.footprint
 
+    def floor_top(self, state: ScanState) -> float | None:
+        """The height no part's face lies at or below: the floor and `floor_clearance_mm` (None: no floor known)."""
+        return None if state.floor_mm is None else state.floor_mm + self.config.floor_clearance_mm
+
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
-        return state.floor_mm is not None and candidate.top_mm < state.floor_mm + self.config.floor_clearance_mm
+        return state.floor_mm is not None and candidate.top_mm < self.floor_top(state)
 
     def candidate_budget(self, result: LocateResult) -> int:
         """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while it has
