@@ -115,7 +115,8 @@ class LocateConfig:
     floor_clearance_mm : float
         The search ends where the top of what is left lies within this of the floor: no
         part lies so low, and what is left is the floor (development bracket crowded-0008
-        of seeds 1100000: four candidates cut out of the floor, 3 s, none a part).
+        of seeds 1100000: four candidates cut out of the floor, 3 s, none a part); nor is a
+        label so low a part's face (`segment.segment_topmost`'s ``floor_mm``).
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
