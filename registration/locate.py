@@ -115,8 +115,7 @@ class LocateConfig:
     floor_clearance_mm : float
         The search ends where the top of what is left lies within this of the floor: no
         part lies so low, and what is left is the floor (development bracket crowded-0008
-        of seeds 1100000: four candidates cut out of the floor, 3 s, none a part); nor is a
-        label so low a part's face (`segment.segment_topmost`'s ``floor_mm``).
+        of seeds 1100000: four candidates cut out of the floor, 3 s, none a part).
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
@@ -426,8 +425,7 @@ class Locator:
                     self.remove_spikes_at_top(state)
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
                                             state.unsegmented(), self.config.spikes.max_spike_px,
-                                            centred={c.peak for c in result.candidates},
-                                            floor_mm=self.floor_top(state))
+                                            centred={c.peak for c in result.candidates})
             if candidate is None or self.on_the_floor(state, candidate):
                 break
             result.candidates.append(candidate)
@@ -861,13 +859,9 @@ class Locator:
             return estimate.footprint
         return candidate.mask | estimate.footprint
 
-    def floor_top(self, state: ScanState) -> float | None:
-        """The height no part's face lies at or below: the floor and `floor_clearance_mm` (None: no floor known)."""
-        return None if state.floor_mm is None else state.floor_mm + self.config.floor_clearance_mm
-
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
-        return state.floor_mm is not None and candidate.top_mm < self.floor_top(state)
+        return state.floor_mm is not None and candidate.top_mm < state.floor_mm + self.config.floor_clearance_mm
 
     def candidate_budget(self, result: LocateResult) -> int:
         """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while it has

@@ -423,12 +423,10 @@ def algorithm_one(labels: np.ndarray, heights: np.ndarray, config: SegmentConfig
 
 
 def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibration: Calibration,
-                  config: SegmentConfig, near: tuple[slice, slice] | None = None,
-                  floor_mm: float | None = None) -> list[int]:
+                  config: SegmentConfig, near: tuple[slice, slice] | None = None) -> list[int]:
     """Labels that make up the topmost part when edges split it (thesis §3.4, second algorithm).
 
-    Labels smaller than a fragment, or larger than a whole part, are dropped, and so are labels of the floor
-    (their mean height no more than `floor_mm`, if given); the master label is the one with the
+    Labels smaller than a fragment, or larger than a whole part, are dropped; the master label is the one with the
     highest mean height (of those with a pixel in the window `near`, if given: none there, no part); labels whose
     mean height above the cut is under `master_fraction` of the master's are dropped; the rest join the master if
     their centres (middle of their bounding box, as in the thesis) lie closer to the master's than
@@ -442,11 +440,6 @@ def algorithm_two(labels: np.ndarray, heights: np.ndarray, cut_mm: float, calibr
     if not regions:
         return []
     means = {label: float(np.nanmean(all_regions.values(heights, label))) - cut_mm for label in regions}
-    if floor_mm is not None:     # a pocket of floor walled in by a part standing on its edges is no face of it
-        means = {label: mean for label, mean in means.items() if mean + cut_mm > floor_mm}
-        regions = [label for label in regions if label in means]
-        if not regions:
-            return []
     masters = regions if near is None else [label for label in np.unique(labels[near]) if label in means]
     if not masters:
         return []
@@ -628,8 +621,7 @@ _NEIGHBOURS = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (d
 
 def segment_topmost(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
                     exclude: np.ndarray | None = None, max_spike_px: int = 100,
-                    centred: Collection[tuple[int, int]] = (),
-                    floor_mm: float | None = None) -> Candidate | None:
+                    centred: Collection[tuple[int, int]] = ()) -> Candidate | None:
     """The topmost part's pixels, following the thesis's two algorithms.
 
     Parameters
@@ -646,13 +638,6 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         The pixels earlier windows were centred on (`Candidate.peak`): a highest pixel that
         is no surface's gets one window; after that, the window is centred on the highest
         point of a surface (`surface_peak`).
-    floor_mm : float, optional
-        No part's face lies this low (the floor and a clearance): the second algorithm
-        takes no label whose mean height is no more (the last bracket of a sequence,
-        standing on its legs' edges, walls in a pocket of floor that the dilated edges of
-        its 2 mm walls leave the only label near its top: segmented as the bracket and
-        refused, development bracket seq03-0007 of seeds 2300000). The top at the peak
-        is then what the first algorithm finds, or what lies at the peak (`top_at`).
 
     Returns
     -------
@@ -677,7 +662,7 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     one = algorithm_one(labels, local, config)
     fine_all = fine.copy()
     fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
-    used = algorithm_two(fine, local, cut, calibration, config, near, floor_mm)
+    used = algorithm_two(fine, local, cut, calibration, config, near)
     joined = in_labels(fine, used) if used else None
     if one is not None:
         chosen, algorithm = labels == one, 1

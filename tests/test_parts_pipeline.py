@@ -1073,27 +1073,22 @@ def test_the_last_bracket_standing_on_its_edge_is_picked_though_no_label_holds_i
     assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
 
 
-def test_the_last_bracket_standing_on_its_edges_round_a_pocket_of_floor_is_segmented_from_its_walls_and_picked(
-        bracket_default_database):
-    # bracket seq03-0007 of seeds 2300000 (fresh for a report, then read), simulated as the benchmark does: the last
-    # bracket stands on its legs' edges by the bin's wall, a V of 2 mm walls that walls in a pocket of floor; the
-    # dilated edges left the pocket the only label near the top, and the second algorithm segmented it (90 % floor)
-    # as the bracket: refused, the bin not emptied. The floor is no face of a part (`Locator.floor_top`)
-    from registration.segment import segment_topmost
-
+@pytest.mark.xfail(reason="BUG: registration/segment.py algorithm_two() joins to the master a pocket of floor that the "
+                          "last bracket of a sequence, standing on its legs' edges by the bin's wall, walls in (its 2 mm "
+                          "walls eaten by the dilated edges): the segment is 90 % floor and refused, the bin not emptied "
+                          "(fresh bracket seq03-0007 of seeds 2300000, read after its report). Taking no label of the floor "
+                          "(mean height within floor_clearance_mm of the floor) picks it 0.50 mm off at 0.975, and on "
+                          "development seq03-0000 of 2100000 gave a cleaner segment whose poses' explanations let a "
+                          "bracket 3 % covered come first (Locator.rank: of doubtful picks, one that explains its segment "
+                          "first), no pick -> confidently wrong: not landed until the rank tells them apart, 2026-12-24")
+def test_the_last_bracket_standing_on_its_edges_round_a_pocket_of_floor_is_picked(bracket_default_database):
     bracket = zoo_part("bracket")
     scene = benchmark_sequence_scene(bracket, 2304000 + 3, 7)
     free = [r for r in scene.truth["instances"] if r["pickable"]]
     assert len(scene.truth["instances"]) == 1 and len(free) == 1
-    locator = Locator(bracket_default_database)
-    state = locator.prepare(scene.scan)
-    seen = scene.scan.heights > 12.0      # the part's pixels: the floor lies at 10 mm
-    for floor_mm, on_the_part in ((None, False), (locator.floor_top(state), True)):
-        candidate = segment_topmost(state.heights, state.calibration, locator.config.segment, state.unsegmented(),
-                                    locator.config.spikes.max_spike_px, floor_mm=floor_mm)
-        assert ((candidate.mask & seen).sum() >= 0.95 * candidate.mask.sum()) == on_the_part
-    pick = locator.locate(scene.scan).picks[0]
-    assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
+    picks = Locator(bracket_default_database).locate(scene.scan).picks
+    assert picks and mssd(picks[0].pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices,
+                          bracket.symmetry) < RIGHT_MSSD_MM
 
 
 def test_a_pose_agreed_with_too_little_for_what_it_leaves_unexplained_is_no_pick_and_the_search_goes_on(
