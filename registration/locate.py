@@ -149,6 +149,9 @@ class LocateConfig:
         channel 21 % shadowed and 0.3 % covered, 30 % covered in truth, after a free one
         1.8 % shadowed and 1.2 % covered (development standing-0003 of seeds 1200000: above
         0.05).
+    min_ranked_explanation : float
+        ...and before that, one whose `explanation_score` is at least this comes before one
+        whose is not (`Locator.rank`).
     gripper : registration.grasp.Gripper or None
         With a gripper, a part is a pick only where it can grip it (`registration.grasp`).
     pick_points : tuple of registration.grasp.PickPoint or None
@@ -184,6 +187,7 @@ class LocateConfig:
     ambiguity_mm: float = 1.0
     turnover_min_confidence: float = 0.2
     shadow_weight: float = 0.2
+    min_ranked_explanation: float = 0.5
     gripper: "Gripper | None" = None
     pick_points: "tuple[PickPoint, ...] | None" = None
     grasp: "GraspConfig | None" = None
@@ -777,9 +781,10 @@ class Locator:
 
     def rank(self, pick: PoseEstimate) -> tuple[bool, bool, bool, float]:
         """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
-        doubtful, one whose pose the scan shows comes before an `ambiguous` one, one that explains the pixels
-        segmented for it (`explains`) before one that does not, and then the one the scan shows covered over
-        less of its footprint, a shadowed pixel counting for `LocateConfig.shadow_weight` of a covered one.
+        doubtful, one whose pose the scan shows comes before an `ambiguous` one, one that explains at least
+        `LocateConfig.min_ranked_explanation` of the pixels segmented for it before one that does not, and then
+        the one the scan shows covered over less of its footprint, a shadowed pixel counting for
+        `LocateConfig.shadow_weight` of a covered one.
 
         A pose that may be the other of two is wrong half the time, a part perhaps covered
         by a few percent of its footprint is mostly free (development seeds 140000 and
@@ -793,12 +798,19 @@ class Locator:
         30 % covered in truth, was picked before a free channel 1.2 % covered, 1.8 % shadowed).
         Less covered is no sign of right, though: a bracket posed 42 mm off, explaining 38 % of
         its segment, 0.9 % shadowed, came before two right ones 2.0 % and 3.8 % shadowed that
-        explained theirs (development bracket pile-0006 of seeds 1200000).
+        explained theirs (development bracket pile-0006 of seeds 1200000). But a free part's
+        segment often holds a neighbour, and its steep faces leave much of it without data:
+        taken at `explains` (the depth check's 0.8), the rule put a bracket 2 % covered that
+        explained its segment before the free one found 0.07 mm off that explained 61 % of
+        its own (fresh bracket crowded-0008 of seeds 2300000, confidently wrong). Replayed
+        over the first picks of 960 development scans (bracket 1500000-1800000, channel and
+        plate 1100000-1300000), a bound of 0.5 changes no pick's outcome, 0.4 one for the worse.
         """
         doubtful = self.doubtful(pick)
         if not doubtful:
             return False, False, False, 0.0
-        unexplained = pick.explanation is not None and not self.explains(pick.explanation)
+        unexplained = pick.explanation is not None and not self.symmetry.continuous \
+            and pick.explanation < self.config.min_ranked_explanation
         return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
 
     def refused(self, pick: PoseEstimate) -> bool:
