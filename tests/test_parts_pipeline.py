@@ -1073,6 +1073,21 @@ def test_the_last_bracket_standing_on_its_edge_is_picked_though_no_label_holds_i
     assert mssd(pick.pose, np.asarray(free[0]["pose"]), bracket.mesh.vertices, bracket.symmetry) < RIGHT_MSSD_MM
 
 
+def test_of_doubtful_picks_a_free_one_explaining_most_of_its_segment_comes_before_a_covered_one(
+        bracket_default_database):
+    # bracket crowded-0008 of seeds 2300000 (fresh for a report, then read), simulated as the benchmark does: the free
+    # bracket, a leg standing steeply (a third of its footprint without data), was found 0.07 mm off at 0.99, doubtful,
+    # explaining 61 % of its segment; a bracket 2 % covered that explained its own came first: confidently wrong
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 2302008)
+    locator = Locator(bracket_default_database)
+    picks = locator.locate(scene.scan).picks
+    free = [np.asarray(r["pose"]) for r in scene.truth["instances"] if r["pickable"]]
+    assert picks and locator.doubtful(picks[0])
+    assert locator.config.min_ranked_explanation <= picks[0].explanation < locator.config.verify.min_confidence
+    assert min(mssd(picks[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in free) < RIGHT_MSSD_MM
+
+
 @pytest.mark.xfail(reason="BUG: registration/segment.py algorithm_two() joins to the master a pocket of floor that the "
                           "last bracket of a sequence, standing on its legs' edges by the bin's wall, walls in (its 2 mm "
                           "walls eaten by the dilated edges): the segment is 90 % floor and refused, the bin not emptied "
