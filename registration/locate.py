@@ -42,7 +42,7 @@ TURNOVERS_DISTINCT_DEG = 10.0
 # Vertices the ambiguity check measures a pose's difference at, at most.
 MAX_CHECK_POINTS = 500
 # Angles between templates this close to `RoughConfig.distinct_deg` are ties, decided by `rotation_error_deg`
-# (`Locator.rotation_distance`); the fast angles are within 1e-11 deg of it.
+# (`Locator.rotation_distance`); the fast angles are within 1e-9 deg of it there.
 ANGLE_TIE_DEG = 1e-6
 
 
@@ -809,9 +809,13 @@ class Locator:
         doubtful = self.doubtful(pick)
         if not doubtful:
             return False, False, False, 0.0
-        unexplained = pick.explanation is not None and not self.symmetry.continuous \
-            and pick.explanation < self.config.min_ranked_explanation
+        unexplained = self.explains_less_than(pick, self.config.min_ranked_explanation)
         return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
+
+    def explains_less_than(self, pick: PoseEstimate, share: float) -> bool:
+        """Whether the pick's `explanation_score` is below `share` (a part sampled as round always explains its
+        segment: `explains`)."""
+        return pick.explanation is not None and not self.symmetry.continuous and pick.explanation < share
 
     def refused(self, pick: PoseEstimate) -> bool:
         """Whether a pose accepted by the depth check is still no pick: doubtful and explaining little of its segment
@@ -836,8 +840,7 @@ class Locator:
         would have refused three right picks of 1600000-1800000. A part sampled as round
         always explains its segment (`explains`).
         """
-        return (pick.explanation is not None and not self.symmetry.continuous and self.doubtful(pick)
-                and pick.explanation < self.config.min_doubtful_explanation)
+        return self.doubtful(pick) and self.explains_less_than(pick, self.config.min_doubtful_explanation)
 
     def too_unsure(self, pick: PoseEstimate) -> bool:
         """Whether the pick does not explain its segment (`explains`) and the scan agrees with it less than
@@ -852,7 +855,7 @@ class Locator:
         in the wall's shadow) was picked so: a view turned end for end over the face the scan
         shows, 18 mm off, at 0.88, explaining 0.42 of its segment.
         """
-        return (pick.explanation is not None and not self.explains(pick.explanation)
+        return (self.explains_less_than(pick, self.config.verify.min_confidence)
                 and pick.confidence < self.config.min_unexplaining_confidence)
 
     def searched(self, candidate: Candidate, estimate: PoseEstimate | None, accepted: bool,

@@ -90,9 +90,9 @@ def rotation_distances_deg(rotation: np.ndarray, others: np.ndarray, symmetry: S
     thresholds.
 
     The angle comes from the trace of the relative rotation (``arccos((tr - 1) / 2)``), which
-    loses precision near 0 and 180 degrees: within 1e-6 deg of `rotation_error_deg` elsewhere,
-    and a few thousandths of a degree near them, where no threshold lies. Reported errors are
-    `rotation_error_deg`'s.
+    loses precision near 0 and 180 degrees: within 1e-9 deg of `rotation_error_deg` from a
+    hundredth of a degree to 179.99, within a few millionths of a degree nearer 0 and 180,
+    where no threshold lies. Reported errors are `rotation_error_deg`'s.
     """
     r = np.asarray(rotation, float)[:3, :3]
     others = np.asarray(others, float).reshape(-1, *np.shape(others)[-2:])[:, :3, :3]
