@@ -25,7 +25,8 @@ from scanner.spikes import SpikeConfig, continuous_components, remove_spikes, sp
 
 from .metrics import mssd, rotation_distances_deg, rotation_error_deg
 from .pose import PoseEstimate
-from .refine import ModelSurface, RefineConfig, align_outline, best_spin, refine_pose, slide_to_agree
+from .refine import (ModelSurface, RefineConfig, Refinement, align_outline, best_spin, refine_pose, slide_in_plane,
+                     slide_to_agree)
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
 from .rim import RimConfig, frame_in_layers, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
@@ -674,8 +675,10 @@ class Locator:
         `best_refined`). A pose the scan agrees with surely (`VerifyConfig.sure_confidence`) ends
         the hypotheses; given `explaining_more_than`, only one whose score is higher (the
         search for a pose that explains more than one found already, which a pose sure but
-        explaining no more would end short of it). Returns the best estimate, whether it is
-        accepted, and its score; the templates refined are added to `tried`, if given.
+        explaining no more would end short of it). A pose not sure is slid where ICP left it
+        free (`slid`), and the slid pose taken where the scan accepts it and agrees with it more.
+        Returns the best estimate, whether it is accepted, and its score; the templates
+        refined are added to `tried`, if given.
         """
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
         refined_poses = []
@@ -687,6 +690,11 @@ class Locator:
             if tried is not None:
                 tried.add(hypothesis.template)
             verdict = self.verdict(state, refined.pose)
+            if not (verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence):
+                slid = self.slid(state, refined)
+                slid_verdict = None if slid is None else self.verdict(state, slid.pose)
+                if slid_verdict is not None and slid_verdict.accepted and slid_verdict.confidence > verdict.confidence:
+                    refined, verdict = slid, slid_verdict
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
@@ -765,6 +773,34 @@ class Locator:
                                          config, self.config.verify.agree_mm)
             refined.pose = aligned
         return refined
+
+    def slid(self, state: ScanState, refined: Refinement) -> Refinement | None:
+        """A refined pose of a part not sampled as round slid within the directions ICP could not observe, as far
+        as the rough pose may be off, to where its footprint agrees with the scan most (`slide_in_plane`), and
+        refined again from there; None where it does not move.
+
+        Refined again with the scan points near it there: ICP and the outline turn it (a
+        channel's flat web and wall tops show ICP nothing of its turn about the vertical),
+        and the slide, now on any gain, takes it back where the outline took it off (a
+        channel slid right was laid on the edge of the band of missing data its far end lay
+        in, 1.4 mm off, where 1 % less of its footprint agreed with the scan).
+        """
+        if self.symmetry.continuous or not refined.unobserved:
+            return None
+        config, agree_mm = self.config.refine, self.config.verify.agree_mm
+        pose = slide_in_plane(refined.pose, refined.weak, state.heights,
+                              self.model.heights(refined.pose, state.calibration), state.calibration, config, agree_mm)
+        if pose is refined.pose:
+            return None
+        points = self.source_points(state, pose)
+        if len(points) < MIN_SOURCE_POINTS:
+            return None
+        again = self.refine(state, points, pose)
+        if again.unobserved:
+            again.pose = slide_in_plane(again.pose, again.weak, state.heights,
+                                        self.model.heights(again.pose, state.calibration), state.calibration,
+                                        config, agree_mm, min_gain=0.0)
+        return again
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """Scan points near the model at `pose`: within its dilated footprint and close to its surface."""

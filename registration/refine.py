@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from .icp import PointGrid, point_to_plane_icp
@@ -75,6 +76,9 @@ class RefineConfig:
     slide_min_gain : float
         `slide_to_agree` moves a pose along the axis ICP could not observe only where that
         makes at least this fraction of its footprint more agree with the scan.
+    slide_reach_mm : float
+        `slide_in_plane` slides a pose of a part not sampled as round this far at most (the
+        NCC search's reach, `RoughConfig.search_mm`: a rough pose may be off so much)...
     """
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
@@ -87,6 +91,7 @@ class RefineConfig:
     max_turn_deg: float = 15.0
     spin_step_deg: float = 5.0
     slide_min_gain: float = 0.03
+    slide_reach_mm: float = 8.0
 
 
 @dataclass
@@ -352,10 +357,10 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     neither end does, and a dowel 1.9 mm off along its axis was picked at 0.93 (the truth:
     0.996; dowel seq00-0002 of seeds 600000). Moved by t along the weak direction d, the
     model's height at pixel p + t d_xy is its height at p plus t d_z: the footprint
-    pixels whose scan there agrees within `agree_mm` are counted at every shift within
-    `config.max_shift_mm`, a pixel pitch / 2 apart, and the pose is moved to the middle of
-    the run of shifts with the most, the one nearest where it is, where that gains at least
-    `config.slide_min_gain` of the footprint.
+    pixels whose scan there agrees within `agree_mm` are counted (`agreeing_pixels`) at
+    every shift within `config.max_shift_mm`, a pixel pitch / 2 apart, and the pose is
+    moved to the middle of the run of shifts with the most, the one nearest where it is,
+    where that gains at least `config.slide_min_gain` of the footprint.
 
     Parameters
     ----------
@@ -376,14 +381,9 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     direction = directions[:, 0]
     pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
     shifts = np.arange(-config.max_shift_mm, config.max_shift_mm + pitch / 4, pitch / 2)
-    model = model_heights[rows, cols]
-    at_rows = np.rint(rows[None, :] + np.outer(shifts, direction[1] / calibration.y_pitch_mm)).astype(int)
-    at_cols = np.rint(cols[None, :] + np.outer(shifts, direction[0] / calibration.x_pitch_mm)).astype(int)
-    inside = (at_rows >= 0) & (at_rows < heights.shape[0]) & (at_cols >= 0) & (at_cols < heights.shape[1])
-    scan = np.where(inside, heights[np.clip(at_rows, 0, heights.shape[0] - 1),
-                                    np.clip(at_cols, 0, heights.shape[1] - 1)], np.nan)
-    with np.errstate(invalid="ignore"):
-        agree = (np.abs(scan - model[None, :] - shifts[:, None] * direction[2]) <= agree_mm).sum(axis=1)
+    agree = agreeing_pixels(heights, rows, cols, model_heights[rows, cols],
+                            shifts * (direction[1] / calibration.y_pitch_mm),
+                            shifts * (direction[0] / calibration.x_pitch_mm), shifts * direction[2], agree_mm)
     here = int(np.argmin(np.abs(shifts)))
     if agree.max() - agree[here] < config.slide_min_gain * len(rows):
         return pose
@@ -397,6 +397,104 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     moved = pose.copy()
     moved[:3, 3] += float(np.mean(shifts[run])) * direction
     return moved
+
+
+def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
+                   calibration, config: RefineConfig, agree_mm: float, min_gain: float | None = None) -> np.ndarray:
+    """Slide the pose within the directions ICP could not observe, as far as a rough pose may be off, to where
+    most of its footprint agrees with the scan.
+
+    A channel's web or a plate's face, flat and facing the scanner, tells ICP nothing
+    about where the part lies across it, and `align_outline` looks for its outline only
+    within `config.max_shift_mm`. The rough pose is off by more where a view a few degrees
+    off fits a prismatic part better slid along its length: the last channel of a
+    sequence, open side up, its far end in the bin wall's band of missing data, was placed
+    by a view 4 deg off 7.8 mm along its length into the band, where nothing contradicts
+    it, and refused (0.76; the truth 0.98; development channel seq03-0007 of seeds
+    2300000). The footprint pixels that agree with the scan within `agree_mm`
+    (`agreeing_pixels`) are counted at the shifts along the shown weak directions within
+    `config.slide_reach_mm`, a pixel pitch apart (a channel's walls are four pixels wide: a
+    coarser grid stepped over the ridge of shifts that lays them on their scan), then every
+    half pitch within a pitch of the best (of equals, the nearest where it is); the pose
+    moves to the middle of the shifts with the most, where that gains at least `min_gain`
+    of the footprint (default `config.slide_min_gain`), and a pixel.
+
+    Parameters
+    ----------
+    pose : (4, 4) ndarray
+    weak : (3, n) ndarray
+        Directions left unobserved (`Refinement.weak`); those the scan can show
+        (`shown_directions`: one or two) are slid along.
+    heights, model_heights : (H, W) ndarray
+        The scan, and the model raycast at `pose` (NaN off the model).
+    calibration : Calibration
+    config : RefineConfig
+    agree_mm : float
+    min_gain : float, optional
+
+    Returns
+    -------
+    (4, 4) ndarray
+        The moved pose, or `pose` itself where no shift gains enough.
+    """
+    directions = shown_directions(weak)
+    rows, cols = np.nonzero(np.isfinite(model_heights))
+    if directions.shape[1] == 0 or len(rows) < OUTLINE_MIN_PIXELS:
+        return pose
+    model = model_heights[rows, cols]
+    pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
+    per_mm = np.array([1.0 / calibration.x_pitch_mm, 1.0 / calibration.y_pitch_mm, 1.0])
+
+    def agreement(shifts: np.ndarray) -> np.ndarray:   # (S, m) shifts along the directions -> (S,) pixels
+        moved = (shifts @ directions.T) * per_mm          # (S, 3): columns, rows, mm up
+        return agreeing_pixels(heights, rows, cols, model, moved[:, 1], moved[:, 0], moved[:, 2], agree_mm)
+
+    start = np.zeros((1, directions.shape[1]))
+    shifts = shift_grid(config.slide_reach_mm, pitch, directions.shape[1])
+    agree = agreement(shifts)
+    most = np.flatnonzero(agree == agree.max())
+    nearest = shifts[most[np.argmin(np.linalg.norm(shifts[most], axis=1))]]
+    shifts = nearest + shift_grid(pitch, pitch / 2, directions.shape[1])
+    agree = agreement(shifts)
+    min_gain = config.slide_min_gain if min_gain is None else min_gain
+    if agree.max() - agreement(start)[0] < max(min_gain * len(rows), 1):
+        return pose
+    best = shifts[agree == agree.max()].mean(axis=0)   # the middle of the plateau of equally good shifts
+    moved = pose.copy()
+    moved[:3, 3] += directions @ best
+    return moved
+
+
+def agreeing_pixels(heights: np.ndarray, rows: np.ndarray, cols: np.ndarray, model: np.ndarray,
+                    row_shifts: np.ndarray, col_shifts: np.ndarray, rises_mm: np.ndarray,
+                    agree_mm: float) -> np.ndarray:
+    """(S,): for each of S shifts, the footprint pixels (`rows`, `cols`, model heights `model`) whose scan, at the
+    pixel moved by (`row_shifts`, `col_shifts`) pixels (rounded to the nearest, half to even), lies within
+    `agree_mm` of the model raised by `rises_mm`; off the scan, or where it has no data, a pixel does not agree.
+
+    One compiled pass (`count_agreeing`): a slide in a plane tries a thousand shifts of two
+    thousand pixels, as numpy a pass over arrays of two million per step.
+    """
+    return count_agreeing(np.ascontiguousarray(heights, np.float64), np.asarray(rows, np.int64),
+                          np.asarray(cols, np.int64), np.asarray(model, np.float64),
+                          np.asarray(row_shifts, np.float64), np.asarray(col_shifts, np.float64),
+                          np.asarray(rises_mm, np.float64), float(agree_mm))
+
+
+@njit(cache=True, nogil=True)
+def count_agreeing(heights, rows, cols, model, row_shifts, col_shifts, rises, agree_mm):  # pragma: no cover - compiled
+    """`agreeing_pixels`' count, shift by shift, with numpy's arithmetic: (scan - model) - rise, NaN agreeing not."""
+    h, w = heights.shape
+    counts = np.zeros(len(row_shifts), np.int64)
+    for s in range(len(row_shifts)):
+        count = 0
+        for i in range(len(rows)):
+            r = int(np.rint(rows[i] + row_shifts[s]))
+            c = int(np.rint(cols[i] + col_shifts[s]))
+            if 0 <= r < h and 0 <= c < w and abs(heights[r, c] - model[i] - rises[s]) <= agree_mm:
+                count += 1
+        counts[s] = count
+    return counts
 
 
 def best_shifts(cost: "OutlineCost", start: np.ndarray, stages) -> tuple[np.ndarray, np.ndarray]:

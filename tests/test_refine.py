@@ -12,7 +12,8 @@ from scipy.spatial.transform import Rotation
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
-from registration.refine import ModelSurface, RefineConfig, align_outline, best_spin, guard_translation, refine_pose
+from registration.refine import (ModelSurface, RefineConfig, agreeing_pixels, align_outline, best_spin, guard_translation,
+                                 refine_pose, slide_in_plane)
 from registration.verify import PosedModel
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -282,3 +283,46 @@ def test_outline_cost_of_every_turn_and_shift_at_once_is_each_one_by_itself():
             x, y = (turned + basis @ shift).T / 0.5
             value = ndimage.map_coordinates(distance.astype(float), [y, x], order=1, mode="nearest")
             assert cost[a, s] == pytest.approx(np.minimum(value, 2.0).mean(), abs=1e-5)
+
+
+# -- slide_in_plane ----------------------------------------------------------------------------------------------------
+
+def test_agreeing_pixels_counts_as_numpy_does_at_half_pixel_shifts_off_the_scan_and_on_missing_data():
+    rng = np.random.default_rng(7)
+    heights = rng.normal(10.0, 0.4, (40, 50))
+    heights[rng.random(heights.shape) < 0.1] = np.nan
+    rows, cols = rng.integers(0, 40, 300), rng.integers(0, 50, 300)
+    model = heights[rows, cols] + rng.normal(0.0, 0.3, 300)
+    row_shifts = np.r_[np.arange(-45.0, 46.0, 0.5), 0.5, -0.5, 2.5]      # off the scan both ways, and halves
+    col_shifts = np.resize(np.arange(-3.0, 3.5, 0.5), len(row_shifts))
+    rises = np.resize([0.0, 0.25, -0.4], len(row_shifts))
+    at_rows = np.rint(rows[None, :] + row_shifts[:, None]).astype(int)
+    at_cols = np.rint(cols[None, :] + col_shifts[:, None]).astype(int)
+    inside = (at_rows >= 0) & (at_rows < 40) & (at_cols >= 0) & (at_cols < 50)
+    scan = np.where(inside, heights[np.clip(at_rows, 0, 39), np.clip(at_cols, 0, 49)], np.nan)
+    with np.errstate(invalid="ignore"):
+        expected = (np.abs(scan - model[None, :] - rises[:, None]) <= 0.3).sum(axis=1)
+    counts = agreeing_pixels(heights, rows, cols, model, row_shifts, col_shifts, rises, 0.3)
+    np.testing.assert_array_equal(counts, expected)
+    assert counts.min() == 0 and counts.max() > 50
+
+
+def test_slide_in_plane_brings_a_flat_top_back_within_a_pixel_from_beyond_the_outline_s_reach():
+    # a flat box face up tells ICP nothing across it: started 6 mm off along one side and 3 mm along the other,
+    # beyond RefineConfig.max_shift_mm, it is slid back to where its footprint agrees with the scan
+    calibration = Calibration()
+    heights = np.full(calibration.shape, 0.0)
+    truth = np.zeros(calibration.shape, bool)
+    truth[40:80, 50:70] = True
+    heights[truth] = 5.0
+    model_heights = np.full(calibration.shape, np.nan)
+    off_rows, off_cols = int(round(3.0 / calibration.y_pitch_mm)), int(round(6.0 / calibration.x_pitch_mm))
+    model_heights[40 + off_rows:80 + off_rows, 50 + off_cols:70 + off_cols] = 5.0
+    pose = np.eye(4)
+    pose[:3, 3] = (6.0, 3.0, 5.0)                       # the truth at (0, 0, 5)
+    config = RefineConfig()
+    assert config.max_shift_mm < 6.0
+    slid = slide_in_plane(pose, np.eye(3)[:, :2], heights, model_heights, calibration, config, 0.5)
+    assert np.abs(slid[:2, 3]).max() < max(calibration.x_pitch_mm, calibration.y_pitch_mm) and slid[2, 3] == 5.0
+    unmoved = slide_in_plane(slid, np.eye(3)[:, :2], heights, np.where(truth, 5.0, np.nan), calibration, config, 0.5)
+    assert unmoved is slid                              # where it agrees most already, it stays
