@@ -693,7 +693,7 @@ class Locator:
             if not (verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence):
                 slid = self.slid(state, refined)
                 slid_verdict = None if slid is None else self.verdict(state, slid.pose)
-                if slid_verdict is not None and slid_verdict.accepted and slid_verdict.confidence > verdict.confidence:
+                if slid_verdict is not None and self.slid_better(slid_verdict, verdict):
                     refined, verdict = slid, slid_verdict
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
@@ -801,6 +801,22 @@ class Locator:
                                         self.model.heights(again.pose, state.calibration), state.calibration,
                                         config, agree_mm, min_gain=0.0)
         return again
+
+    def slid_better(self, slid, verdict) -> bool:
+        """Whether a slid pose's verdict (`slid`) is taken over the verdict on the pose it was slid from: accepted,
+        agreed with more, and seen covered and overhung together over no more than `VerifyConfig.max_covered`.
+
+        Slid to where its footprint agrees with the scan most, a pose may go under a
+        neighbour's edge, and the depth check sees little of a cover that lies in its
+        shadow: a bracket 3.8 % covered in truth, posed right at 0.93 (2.8 % seen covered,
+        1.2 % overhung), and one 2.6 % covered at 0.99 (1.0 % seen, 2.2 % overhung) were
+        picked from crowded piles with no free part, where the poses they were slid from
+        had been refused (development bracket crowded-0003 of seeds 2200000, seq00-0005 of
+        2400000). Neither of the free parts the slide brought right was overhung; a channel
+        slid to 0.4 mm off its truth is seen covered over 2 % where its thin walls miss their scan.
+        """
+        return slid.accepted and slid.confidence > verdict.confidence \
+            and slid.covered + slid.overhung <= self.config.verify.max_covered
 
     def source_points(self, state: ScanState, pose: np.ndarray) -> np.ndarray:
         """Scan points near the model at `pose`: within its dilated footprint and close to its surface."""

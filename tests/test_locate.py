@@ -327,3 +327,27 @@ def test_of_refined_poses_explaining_alike_the_one_the_scan_agrees_with_most_win
     assert locator.best_refined([(refused, False)]) == (refused, False)
     ties = [_refined(0.97, 0.8, 0.3, 20), _refined(0.97, 0.8, 0.2, 21), _refined(0.97, 0.8, 0.2, 22)]
     assert locator.best_refined([(e, True) for e in ties])[0].template == 21
+
+
+def _verdict(accepted, confidence, covered, overhung):
+    from registration.verify import Verdict
+
+    return Verdict(confidence, covered, 0.0, 0.0, 0.0, 0.9, np.zeros((1, 1), bool), np.zeros((1, 1)), accepted,
+                   overhung=overhung)
+
+
+def test_a_slid_pose_is_taken_only_accepted_agreed_with_more_and_neither_covered_nor_overhung_beyond_the_bound(
+        locator):
+    # development bracket crowded-0003 of seeds 2200000 and seq00-0005 of 2400000: brackets 3.8 % and 2.6 % covered
+    # in truth were slid right, accepted at 0.93 (2.8 % seen covered, 1.2 % overhung) and 0.99 (1.0 %, 2.2 %), and
+    # picked from piles with no free part, where the poses they were slid from had been refused
+    refused = _verdict(False, 0.74, 0.10, 0.01)
+    assert not locator.slid_better(_verdict(True, 0.934, 0.028, 0.012), refused)
+    assert not locator.slid_better(_verdict(True, 0.990, 0.010, 0.022), refused)
+    # the free channel slid back onto its scan (development channel seq03-0007 of 2300000), and one 0.4 mm off its
+    # truth whose thin walls miss their scan over 2 %
+    assert locator.slid_better(_verdict(True, 0.978, 0.008, 0.0), _verdict(False, 0.76, 0.19, 0.01))
+    assert locator.slid_better(_verdict(True, 0.967, 0.0195, 0.0), _verdict(False, 0.76, 0.19, 0.01))
+    # agreed with less, or refused, it is not taken
+    assert not locator.slid_better(_verdict(True, 0.96, 0.0, 0.0), _verdict(True, 0.965, 0.0, 0.0))
+    assert not locator.slid_better(_verdict(False, 0.99, 0.0, 0.0), refused)
