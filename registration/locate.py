@@ -776,8 +776,9 @@ class Locator:
 
     def slid(self, state: ScanState, refined: Refinement) -> Refinement | None:
         """A refined pose of a part not sampled as round slid within the directions ICP could not observe, as far
-        as the rough pose may be off, to where its footprint agrees with the scan most (`slide_in_plane`), and
-        refined again from there; None where it does not move.
+        as the NCC search may have put it off (`RoughConfig.search_mm`), to where its footprint agrees with the
+        scan most (`slide_in_plane`, on a gain of `RefineConfig.slide_min_gain`), and refined again from there;
+        None where it does not move.
 
         Refined again with the scan points near it there: ICP and the outline turn it (a
         channel's flat web and wall tops show ICP nothing of its turn about the vertical),
@@ -787,9 +788,10 @@ class Locator:
         """
         if self.symmetry.continuous or not refined.unobserved:
             return None
-        config, agree_mm = self.config.refine, self.config.verify.agree_mm
+        reach, agree_mm = self.config.rough.search_mm, self.config.verify.agree_mm
         pose = slide_in_plane(refined.pose, refined.weak, state.heights,
-                              self.model.heights(refined.pose, state.calibration), state.calibration, config, agree_mm)
+                              self.model.heights(refined.pose, state.calibration), state.calibration, reach, agree_mm,
+                              self.config.refine.slide_min_gain)
         if pose is refined.pose:
             return None
         points = self.source_points(state, pose)
@@ -798,8 +800,8 @@ class Locator:
         again = self.refine(state, points, pose)
         if again.unobserved:
             again.pose = slide_in_plane(again.pose, again.weak, state.heights,
-                                        self.model.heights(again.pose, state.calibration), state.calibration,
-                                        config, agree_mm, min_gain=0.0)
+                                        self.model.heights(again.pose, state.calibration), state.calibration, reach,
+                                        agree_mm, min_gain=0.0)
         return again
 
     def slid_better(self, slid, verdict) -> bool:

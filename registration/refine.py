@@ -76,9 +76,6 @@ class RefineConfig:
     slide_min_gain : float
         `slide_to_agree` moves a pose along the axis ICP could not observe only where that
         makes at least this fraction of its footprint more agree with the scan.
-    slide_reach_mm : float
-        `slide_in_plane` slides a pose of a part not sampled as round this far at most (the
-        NCC search's reach, `RoughConfig.search_mm`: a rough pose may be off so much)...
     """
 
     correspondence_mm: tuple[float, ...] = (2.0, 1.0, 0.5)
@@ -91,7 +88,6 @@ class RefineConfig:
     max_turn_deg: float = 15.0
     spin_step_deg: float = 5.0
     slide_min_gain: float = 0.03
-    slide_reach_mm: float = 8.0
 
 
 @dataclass
@@ -400,7 +396,7 @@ def slide_to_agree(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
 
 
 def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, model_heights: np.ndarray,
-                   calibration, config: RefineConfig, agree_mm: float, min_gain: float | None = None) -> np.ndarray:
+                   calibration, reach_mm: float, agree_mm: float, min_gain: float) -> np.ndarray:
     """Slide the pose within the directions ICP could not observe, as far as a rough pose may be off, to where
     most of its footprint agrees with the scan.
 
@@ -413,11 +409,11 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     it, and refused (0.76; the truth 0.98; development channel seq03-0007 of seeds
     2300000). The footprint pixels that agree with the scan within `agree_mm`
     (`agreeing_pixels`) are counted at the shifts along the shown weak directions within
-    `config.slide_reach_mm`, a pixel pitch apart (a channel's walls are four pixels wide: a
+    `reach_mm`, a pixel pitch apart (a channel's walls are four pixels wide: a
     coarser grid stepped over the ridge of shifts that lays them on their scan), then every
     half pitch within a pitch of the best (of equals, the nearest where it is); the pose
     moves to the middle of the shifts with the most, where that gains at least `min_gain`
-    of the footprint (default `config.slide_min_gain`), and a pixel.
+    of the footprint, and a pixel.
 
     Parameters
     ----------
@@ -428,9 +424,10 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     heights, model_heights : (H, W) ndarray
         The scan, and the model raycast at `pose` (NaN off the model).
     calibration : Calibration
-    config : RefineConfig
+    reach_mm : float
+        How far the pose may be slid along each direction.
     agree_mm : float
-    min_gain : float, optional
+    min_gain : float
 
     Returns
     -------
@@ -450,13 +447,12 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
         return agreeing_pixels(heights, rows, cols, model, moved[:, 1], moved[:, 0], moved[:, 2], agree_mm)
 
     start = np.zeros((1, directions.shape[1]))
-    shifts = shift_grid(config.slide_reach_mm, pitch, directions.shape[1])
+    shifts = shift_grid(reach_mm, pitch, directions.shape[1])
     agree = agreement(shifts)
     most = np.flatnonzero(agree == agree.max())
     nearest = shifts[most[np.argmin(np.linalg.norm(shifts[most], axis=1))]]
     shifts = nearest + shift_grid(pitch, pitch / 2, directions.shape[1])
     agree = agreement(shifts)
-    min_gain = config.slide_min_gain if min_gain is None else min_gain
     if agree.max() - agreement(start)[0] < max(min_gain * len(rows), 1):
         return pose
     best = shifts[agree == agree.max()].mean(axis=0)   # the middle of the plateau of equally good shifts

@@ -320,9 +320,8 @@ def test_slide_in_plane_brings_a_flat_top_back_within_a_pixel_from_beyond_the_ou
     model_heights[40 + off_rows:80 + off_rows, 50 + off_cols:70 + off_cols] = 5.0
     pose = np.eye(4)
     pose[:3, 3] = (6.0, 3.0, 5.0)                       # the truth at (0, 0, 5)
-    config = RefineConfig()
-    assert config.max_shift_mm < 6.0
-    slid = slide_in_plane(pose, np.eye(3)[:, :2], heights, model_heights, calibration, config, 0.5)
+    assert RefineConfig().max_shift_mm < 6.0
+    slid = slide_in_plane(pose, np.eye(3)[:, :2], heights, model_heights, calibration, 8.0, 0.5, 0.03)
     assert np.abs(slid[:2, 3]).max() < max(calibration.x_pitch_mm, calibration.y_pitch_mm) and slid[2, 3] == 5.0
-    unmoved = slide_in_plane(slid, np.eye(3)[:, :2], heights, np.where(truth, 5.0, np.nan), calibration, config, 0.5)
+    unmoved = slide_in_plane(slid, np.eye(3)[:, :2], heights, np.where(truth, 5.0, np.nan), calibration, 8.0, 0.5, 0.0)
     assert unmoved is slid                              # where it agrees most already, it stays
