@@ -782,9 +782,10 @@ class Locator:
 
         Refined again with the scan points near it there: ICP and the outline turn it (a
         channel's flat web and wall tops show ICP nothing of its turn about the vertical),
-        and the slide, now on any gain, takes it back where the outline took it off (a
-        channel slid right was laid on the edge of the band of missing data its far end lay
-        in, 1.4 mm off, where 1 % less of its footprint agreed with the scan).
+        and the slide, now on any gain and as far as they move a pose (`RefineConfig.max_shift_mm`),
+        takes it back where the outline took it off (a channel slid right was laid on the edge
+        of the band of missing data its far end lay in, 1.4 mm off, where 1 % less of its
+        footprint agreed with the scan).
         """
         if self.symmetry.continuous or not refined.unobserved:
             return None
@@ -800,8 +801,8 @@ class Locator:
         again = self.refine(state, points, pose)
         if again.unobserved:
             again.pose = slide_in_plane(again.pose, again.weak, state.heights,
-                                        self.model.heights(again.pose, state.calibration), state.calibration, reach,
-                                        agree_mm, min_gain=0.0)
+                                        self.model.heights(again.pose, state.calibration), state.calibration,
+                                        self.config.refine.max_shift_mm, agree_mm, min_gain=0.0)
         return again
 
     def slid_better(self, slid, verdict) -> bool:

@@ -45,6 +45,8 @@ OUTLINE_GAIN = 0.8
 # (and at the coarse shifts), then every step about the best of those.
 OUTLINE_TURN_STEP_DEG = 0.5
 OUTLINE_COARSE_TURN_STEPS = 4
+# `slide_in_plane`'s grid over its whole reach counts this many footprint pixels or so (every k-th).
+SLIDE_COARSE_PIXELS = 400
 
 
 @dataclass(frozen=True)
@@ -410,8 +412,9 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     2300000). The footprint pixels that agree with the scan within `agree_mm`
     (`agreeing_pixels`) are counted at the shifts along the shown weak directions within
     `reach_mm`, a pixel pitch apart (a channel's walls are four pixels wide: a
-    coarser grid stepped over the ridge of shifts that lays them on their scan), then every
-    half pitch within a pitch of the best (of equals, the nearest where it is); the pose
+    coarser grid stepped over the ridge of shifts that lays them on their scan; counted over
+    an even subset of `SLIDE_COARSE_PIXELS` pixels or so), then every half pitch within a
+    pitch of the best, over every pixel (of equals, the nearest where it is); the pose
     moves to the middle of the shifts with the most, where that gains at least `min_gain`
     of the footprint, and a pixel.
 
@@ -442,13 +445,14 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
     pitch = max(calibration.x_pitch_mm, calibration.y_pitch_mm)
     per_mm = np.array([1.0 / calibration.x_pitch_mm, 1.0 / calibration.y_pitch_mm, 1.0])
 
-    def agreement(shifts: np.ndarray) -> np.ndarray:   # (S, m) shifts along the directions -> (S,) pixels
+    def agreement(shifts: np.ndarray, every: int = 1) -> np.ndarray:   # (S, m) shifts -> (S,) pixels agreeing
         moved = (shifts @ directions.T) * per_mm          # (S, 3): columns, rows, mm up
-        return agreeing_pixels(heights, rows, cols, model, moved[:, 1], moved[:, 0], moved[:, 2], agree_mm)
+        return agreeing_pixels(heights, rows[::every], cols[::every], model[::every], moved[:, 1], moved[:, 0],
+                               moved[:, 2], agree_mm)
 
     start = np.zeros((1, directions.shape[1]))
     shifts = shift_grid(reach_mm, pitch, directions.shape[1])
-    agree = agreement(shifts)
+    agree = agreement(shifts, max(1, len(rows) // SLIDE_COARSE_PIXELS))
     most = np.flatnonzero(agree == agree.max())
     nearest = shifts[most[np.argmin(np.linalg.norm(shifts[most], axis=1))]]
     shifts = nearest + shift_grid(pitch, pitch / 2, directions.shape[1])
