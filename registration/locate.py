@@ -87,6 +87,12 @@ class LocateConfig:
         the six distinct best of the 64, 96-177 deg off, all refused; the nearest to the
         truth came tenth and, refined, landed 0.6 mm from it at 0.98: the only free bracket).
         Each costs a refinement of a search that failed so far.
+    slide_min_confidence : float
+        A pose slid within the directions ICP could not observe (`Locator.slid`) is refined
+        again only where the scan agrees with it slid this much: of 162 slid poses of the
+        development speed scans (bracket, plate, channel) that agreed less, none was taken
+        after refining; the five taken agreed 0.74-1.0 slid, and refining again is most of a
+        slide's cost.
     explanation_tie : float
         Refined poses of one grouping whose `explanation_score` lies within this of the
         highest explain it alike: of those, the one the scan agrees with most wins
@@ -171,6 +177,7 @@ class LocateConfig:
     doubt_candidates: int = 2
     retry_refine_count: int = 64
     piece_top_k: int = 12
+    slide_min_confidence: float = 0.5
     explanation_tie: float = 0.01
     max_picks: int = 1
     min_doubtful_explanation: float = 0.25
@@ -778,7 +785,8 @@ class Locator:
         """A refined pose of a part not sampled as round slid within the directions ICP could not observe, as far
         as the NCC search may have put it off (`RoughConfig.search_mm`), to where its footprint agrees with the
         scan most (`slide_in_plane`, on a gain of `RefineConfig.slide_min_gain`), and refined again from there;
-        None where it does not move.
+        None where it does not move, or where the scan agrees with it slid over less than
+        `LocateConfig.slide_min_confidence`.
 
         Refined again with the scan points near it there: ICP and the outline turn it (a
         channel's flat web and wall tops show ICP nothing of its turn about the vertical),
@@ -793,7 +801,7 @@ class Locator:
         pose = slide_in_plane(refined.pose, refined.weak, state.heights,
                               self.model.heights(refined.pose, state.calibration), state.calibration, reach, agree_mm,
                               self.config.refine.slide_min_gain)
-        if pose is refined.pose:
+        if pose is refined.pose or self.verdict(state, pose).confidence < self.config.slide_min_confidence:
             return None
         points = self.source_points(state, pose)
         if len(points) < MIN_SOURCE_POINTS:
