@@ -873,56 +873,59 @@ def test_the_last_channel_of_a_sequence_open_side_up_is_picked_from_its_web_and_
     assert match.free and match.errors["mssd_mm"] < RIGHT_MSSD_MM
 
 
-def refined_from(locator: Locator, state, truth: np.ndarray, start: np.ndarray) -> tuple[PoseEstimate, bool]:
-    """The pose `Locator.refine_and_verify` makes of the rough pose `start`, on a candidate of what the scan shows of
-    the part at `truth`, and whether it is accepted."""
+@pytest.fixture(scope="module")
+def channel_locator_15deg():
+    channel = zoo_part("channel")
+    return channel, coarse_locator(channel, STEP_DEG["channel"])
+
+
+def refined_and_slid(locator: Locator, scan, truth: np.ndarray, start: np.ndarray):
+    """From the rough pose `start`: the pose `Locator.refine` makes of it, its verdict, and the pose
+    `Locator.refine_and_verify` makes of it (slid where it is not sure) on a candidate of what the scan shows of the
+    part at `truth`, and whether that is accepted."""
     from registration.rough import Hypothesis
     from registration.segment import Candidate
 
+    state = locator.prepare(scan)
+    refined = locator.refine(state, locator.source_points(state, start), start)
     seen = locator.verdict(state, truth).agree
     candidate = Candidate(seen, 1, float(np.nanmax(state.heights[seen])), (slice(None), slice(None)))
     estimate, accepted, _ = locator.refine_and_verify(state, candidate, [Hypothesis(0, 0.5, start, (0.0, 0.0))])
-    return estimate, accepted
+    return refined, locator.verdict(state, refined.pose), estimate, accepted
 
 
-def test_a_channel_on_its_back_started_off_along_the_floor_is_refined_to_where_the_scan_agrees():
+def test_a_channel_on_its_back_started_off_along_the_floor_is_refined_to_where_the_scan_agrees(
+        channel_locator_15deg):
     # a channel lying on its back, its flat web telling ICP nothing along the floor, was left where align_outline put
     # it: 1.3-1.4 mm along its length, one end in a neighbour's shadow and the other beside missing data (the scan
     # agreed with it at 0.96-0.97, with the truth at 0.993; channel seq00-0002 of seeds 900000 at build-db's
     # defaults: picked 1.42 mm off at 0.96). slide_to_agree slid only along one weak direction, and the web leaves
     # two: slide_in_plane slides within both
-    channel = zoo_part("channel")
+    channel, locator = channel_locator_15deg
     scene = benchmark_sequence_scene(channel, 924000, 2)
     truth = np.asarray(scene.truth["instances"][4]["pose"])
     assert truth[2, 2] < -0.99                                            # on its back: the web on top, flat
-    locator = coarse_locator(channel, STEP_DEG["channel"])
-    state = locator.prepare(scene.scan)
     start = truth.copy()
     start[:3, 3] += (-0.42, 1.64, -0.02)                                  # where build-db's database put it
-    refined = locator.refine(state, locator.source_points(state, start), start)
+    refined, _, estimate, accepted = refined_and_slid(locator, scene.scan, truth, start)
     assert refined.unobserved == 2 and mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 1.0
-    estimate, accepted = refined_from(locator, state, truth, start)
     assert accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.75
 
 
-def test_a_channel_placed_far_along_its_length_into_missing_data_is_slid_back_onto_its_scan():
+def test_a_channel_placed_far_along_its_length_into_missing_data_is_slid_back_onto_its_scan(channel_locator_15deg):
     # the last channel of a sequence, open side up, its far end in the bin wall's band of missing data: the view
     # that fits (4 deg off) was placed 7.8 mm along the channel's length into the band, where nothing contradicts
     # it, and ICP and the outline move a pose 4 mm at most (RefineConfig.max_shift_mm): refused at 0.76, the truth
     # accepted at 0.98, and nothing picked (development channel seq03-0007 of seeds 2300000, simulated here as the
     # benchmark does). Slid as far as the NCC search may have put it off, and refined again, it is accepted
-    channel = zoo_part("channel")
+    channel, locator = channel_locator_15deg
     scene = benchmark_sequence_scene(channel, 2324003, 7)
     truth = np.asarray(scene.truth["instances"][0]["pose"])
-    locator = coarse_locator(channel, STEP_DEG["channel"])
-    state = locator.prepare(scene.scan)
     start = np.eye(4)                                                     # the rough pose of that view
     start[:3, :3] = Rotation.from_rotvec(np.radians([2.62, 0.94, 3.13])).as_matrix() @ truth[:3, :3]
     start[:3, 3] = truth[:3, 3] + (-1.47, -7.8, -0.22)
-    refined = locator.refine(state, locator.source_points(state, start), start)
-    assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 7.0
-    assert not locator.verdict(state, refined.pose).accepted
-    estimate, accepted = refined_from(locator, state, truth, start)
+    refined, verdict, estimate, accepted = refined_and_slid(locator, scene.scan, truth, start)
+    assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 7.0 and not verdict.accepted
     assert accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5
 
 
