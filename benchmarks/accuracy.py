@@ -121,7 +121,8 @@ def main(argv=None) -> int:
     # 61067ef (the same session; the default, which makes accuracy.md again), 170000 and 180000 on those of the
     # reports at 014f60f and 2faad00 (the day's fourth session), 190000 and 200000 on those of the reports at
     # 92e2f42 and 4580748 (the day's fifth), 210000 and 220000 on those of the reports at 73f94db and a5c6b4c, and
-    # 254d656 and f76c7cf (the day's sixth). The next fresh ones: 230000 on.
+    # 254d656 and f76c7cf (the day's sixth), 230000 on those of the reports at 906594d and ccd77df (the seventh),
+    # 240000 on those of the reports at c128d85 and 541757a (the eighth). The next fresh ones: 250000 on.
     parser.add_argument("--seed", type=int, default=160000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")
