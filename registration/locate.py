@@ -697,10 +697,11 @@ class Locator:
             if tried is not None:
                 tried.add(hypothesis.template)
             verdict = self.verdict(state, refined.pose)
-            if not (verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence):
-                slid = self.slid(state, refined)
-                slid_verdict = None if slid is None else self.verdict(state, slid.pose)
-                if slid_verdict is not None and self.slid_better(slid_verdict, verdict):
+            slid = None if verdict.accepted and verdict.confidence >= self.config.verify.sure_confidence \
+                else self.slid(state, refined, verdict)
+            if slid is not None:
+                slid_verdict = self.verdict(state, slid.pose)
+                if self.slid_better(slid_verdict, verdict):
                     refined, verdict = slid, slid_verdict
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
@@ -781,12 +782,13 @@ class Locator:
             refined.pose = aligned
         return refined
 
-    def slid(self, state: ScanState, refined: Refinement) -> Refinement | None:
+    def slid(self, state: ScanState, refined: Refinement, verdict) -> Refinement | None:
         """A refined pose of a part not sampled as round slid within the directions ICP could not observe, as far
         as the NCC search may have put it off (`RoughConfig.search_mm`), to where its footprint agrees with the
         scan most (`slide_in_plane`, on a gain of `RefineConfig.slide_min_gain`), and refined again from there;
         None where it does not move, or where the scan agrees with it slid over less than
-        `LocateConfig.slide_min_confidence`.
+        `LocateConfig.slide_min_confidence`. `verdict` is the depth check's on `refined.pose`
+        (its model raycast there is the one slid).
 
         Refined again with the scan points near it there: ICP and the outline turn it (a
         channel's flat web and wall tops show ICP nothing of its turn about the vertical),
@@ -798,9 +800,8 @@ class Locator:
         if self.symmetry.continuous or not refined.unobserved:
             return None
         reach, agree_mm = self.config.rough.search_mm, self.config.verify.agree_mm
-        pose = slide_in_plane(refined.pose, refined.weak, state.heights,
-                              self.model.heights(refined.pose, state.calibration), state.calibration, reach, agree_mm,
-                              self.config.refine.slide_min_gain)
+        pose = slide_in_plane(refined.pose, refined.weak, state.heights, verdict.model_heights, state.calibration,
+                              reach, agree_mm, self.config.refine.slide_min_gain)
         if pose is refined.pose or self.verdict(state, pose).confidence < self.config.slide_min_confidence:
             return None
         points = self.source_points(state, pose)

@@ -404,7 +404,7 @@ def slide_in_plane(pose: np.ndarray, weak: np.ndarray, heights: np.ndarray, mode
 
     A channel's web or a plate's face, flat and facing the scanner, tells ICP nothing
     about where the part lies across it, and `align_outline` looks for its outline only
-    within `config.max_shift_mm`. The rough pose is off by more where a view a few degrees
+    within `RefineConfig.max_shift_mm`. The rough pose is off by more where a view a few degrees
     off fits a prismatic part better slid along its length: the last channel of a
     sequence, open side up, its far end in the bin wall's band of missing data, was placed
     by a view 4 deg off 7.8 mm along its length into the band, where nothing contradicts
