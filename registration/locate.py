@@ -149,8 +149,13 @@ class LocateConfig:
         (bracket), 0.88 (channel) or 0.32 (plate: upside down it keeps its outline) was
         accepted once refined; 350 of the bracket's 720 lay below 0.2, each a refinement
         (20-25 ms) for nothing.
+    max_ranked_cover : float
+        Of two doubtful picks, one seen covered and overhung together over more than this
+        comes after an ambiguous one (`Locator.rank`): of the 1 303 picks of 880 development
+        scans (bracket, channel, plate of seeds 2200000-2500000) 12 of the 41 seen so over
+        2.5 % were right, 14 of the 22 from 2.0 to 2.5 %, and 70 of the 182 ambiguous (38 %).
     shadow_weight : float
-        Of two doubtful picks, the one less covered comes first, a shadowed pixel counting
+        Of two doubtful picks, the one less covered (and overhung) comes first, a shadowed pixel counting
         for this much of a covered one (`Locator.rank`): a free bolt 4.5 % shadowed by the
         wall must come after one 1.9 % covered (development seeds 50000: below 0.42); a
         channel 21 % shadowed and 0.3 % covered, 30 % covered in truth, after a free one
@@ -194,6 +199,7 @@ class LocateConfig:
     decisive_share: float = 0.5
     ambiguity_mm: float = 1.0
     turnover_min_confidence: float = 0.2
+    max_ranked_cover: float = 0.025
     shadow_weight: float = 0.2
     min_ranked_explanation: float = 0.5
     gripper: "Gripper | None" = None
@@ -843,12 +849,13 @@ class Locator:
                  & (np.abs(heights - edge_heights(model)) <= self.config.source_depth_mm))
         return organized_points(state.heights, state.calibration)[window][close]
 
-    def rank(self, pick: PoseEstimate) -> tuple[bool, bool, bool, float]:
+    def rank(self, pick: PoseEstimate) -> tuple[bool, bool, bool, bool, float]:
         """Picks come in this order (and top down as found where it ties): those not `doubtful` first; of the
-        doubtful, one whose pose the scan shows comes before an `ambiguous` one, one that explains at least
-        `LocateConfig.min_ranked_explanation` of the pixels segmented for it before one that does not, and then
-        the one the scan shows covered over less of its footprint, a shadowed pixel counting for
-        `LocateConfig.shadow_weight` of a covered one.
+        doubtful, one seen covered and overhung together over no more than `LocateConfig.max_ranked_cover`
+        before one seen so over more, then one whose pose the scan shows before an `ambiguous` one, one that
+        explains at least `LocateConfig.min_ranked_explanation` of the pixels segmented for it before one that
+        does not, and then the one the scan shows covered and overhung over less of its footprint, a shadowed
+        pixel counting for `LocateConfig.shadow_weight` of a covered one.
 
         A pose that may be the other of two is wrong half the time, a part perhaps covered
         by a few percent of its footprint is mostly free (development seeds 140000 and
@@ -869,12 +876,24 @@ class Locator:
         its own (fresh bracket crowded-0008 of seeds 2300000, confidently wrong). Replayed
         over the first picks of 960 development scans (bracket 1500000-1800000, channel and
         plate 1100000-1300000), a bound of 0.5 changes no pick's outcome, 0.4 one for the worse.
+
+        A pick seen covered over a few percent, as its outline is overhung, is seldom free, and
+        an ambiguous one is the other of two poses: a channel 4 % covered in truth (3.0 % seen,
+        1.1 % overhung) came before a free one, right and flagged ambiguous, 0.5 % shadowed
+        (fresh channel crowded-0003 of seeds 2500000, confidently wrong); a bracket 3 % covered
+        in truth, seen covered 1.2 % and overhung 1.2 %, before a free one 12 % in shadow (fresh
+        bracket pile-0000 of seeds 2500000, confidently wrong: overhung counted with covered, it
+        comes after). Replayed over the picks of 880 development scans (bracket, channel and
+        plate of seeds 2200000-2500000) with the bound anywhere from 2.0 to 3.0 %, those two first
+        picks change and no other; at 1.5 % one right first pick goes wrong.
         """
         doubtful = self.doubtful(pick)
         if not doubtful:
-            return False, False, False, 0.0
+            return False, False, False, False, 0.0
+        seen = pick.covered + pick.overhung
         unexplained = self.explains_less_than(pick, self.config.min_ranked_explanation)
-        return True, pick.ambiguous, unexplained, pick.covered + self.config.shadow_weight * pick.shadowed
+        return (True, seen > self.config.max_ranked_cover, pick.ambiguous, unexplained,
+                seen + self.config.shadow_weight * pick.shadowed)
 
     def explains_less_than(self, pick: PoseEstimate, share: float) -> bool:
         """Whether the pick's `explanation_score` is below `share` (a part sampled as round always explains its

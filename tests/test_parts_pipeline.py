@@ -571,6 +571,37 @@ def test_of_doubtful_picks_one_whose_pose_the_scan_shows_comes_before_an_ambiguo
     assert sorted([ambiguous, shadowed], key=locator.rank)[0] is shadowed
 
 
+def test_of_doubtful_picks_one_seen_covered_over_a_few_percent_comes_after_an_ambiguous_one(channel_locator):
+    # fresh channel crowded-0003 of seeds 2500000: a channel 4 % covered in truth (3.0 % seen, 1.1 % overhung) was
+    # picked before a free one posed right and flagged ambiguous, confidently wrong; of the development picks seen
+    # covered so a quarter were right, of the ambiguous 41 % (`LocateConfig.max_ranked_cover`)
+    _, locator = channel_locator
+    bound = locator.config.max_ranked_cover
+    covered = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.964, 0, covered=0.030, shadowed=0.006,
+                           overhung=0.011, explanation=0.53)
+    shadowed = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.943, 1, covered=0.025, shadowed=0.096,
+                            overhung=0.008, explanation=0.86)
+    ambiguous = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.998, 2, shadowed=0.005, explanation=0.89,
+                             ambiguous=True)
+    assert all(p.covered + p.overhung > bound for p in (covered, shadowed))
+    assert all(locator.doubtful(p) for p in (covered, shadowed, ambiguous))
+    assert [p.template for p in sorted([covered, shadowed, ambiguous], key=locator.rank)] == [2, 0, 1]
+    # within the bound, a pick the scan shows comes before an ambiguous one, as it did
+    little = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.97, 3, covered=bound / 2, overhung=bound / 4)
+    assert [p.template for p in sorted([ambiguous, little], key=locator.rank)] == [3, 2]
+
+
+def test_of_doubtful_picks_an_outline_overhung_counts_as_covered(channel_locator):
+    # fresh bracket pile-0000 of seeds 2500000: a bracket 3 % covered in truth, seen covered 1.2 % and overhung
+    # 1.2 %, was picked before a free one 12 % in shadow and covered nowhere, confidently wrong
+    _, locator = channel_locator
+    overhung = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.983, 0, covered=0.012, shadowed=0.021,
+                            overhung=0.012, explanation=0.45)
+    in_shadow = PoseEstimate(np.eye(4), np.eye(4), 1.0, 1.0, 0.0, 0.974, 1, shadowed=0.124, explanation=0.41)
+    assert all(locator.doubtful(p) for p in (overhung, in_shadow))
+    assert [p.template for p in sorted([overhung, in_shadow], key=locator.rank)] == [1, 0]
+
+
 def test_of_doubtful_picks_the_one_seen_covered_less_comes_first_however_shadowed(channel_locator):
     # covered is seen, shadowed only possible: the first doubtful pick found, 1.9 % covered, came before a free part
     # 0.0 % covered and 4.5 % in the wall's shadow (the bolt's rim-0009 of seeds 50000); ties stay top down, and
