@@ -25,10 +25,10 @@ from scanner.spikes import SpikeConfig, continuous_components, remove_spikes, sp
 
 from .metrics import mssd, rotation_distances_deg, rotation_error_deg
 from .pose import PoseEstimate
-from .refine import (ModelSurface, RefineConfig, Refinement, align_outline, best_spin, refine_pose, slide_in_plane,
-                     slide_to_agree)
+from .refine import (ModelSurface, RefineConfig, Refinement, align_outline, best_spin, refine_pose, shown_directions,
+                     slide_in_plane, slide_to_agree)
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
-from .rim import RimConfig, frame_in_layers, rim_exclusion
+from .rim import RimConfig, above_the_floor_inside, frame_in_layers, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
 from .verify import PosedModel, VerifyConfig, compare_poses, edge_heights, verify_pose
 
@@ -496,7 +496,8 @@ class Locator:
 
     # -- the stages ------------------------------------------------------------------
     def prepare(self, scan: Scan) -> ScanState:
-        """Check the scan against the database, remove spikes, read the camera off the shadows, set the rim aside."""
+        """Check the scan against the database, remove spikes, read the camera off the shadows, set the rim aside
+        (and the tops wider than a part's, but inside the bin above its floor: `rim.above_the_floor_inside`)."""
         self.database.check_calibration(scan.calibration, scan.source)
         if not scan.valid.any():
             raise ScanError(f"{scan.source}: the scan has no valid pixels")
@@ -504,7 +505,11 @@ class Locator:
         heights = remove_spikes(scan.heights, calibration.z_scale_mm, spikes).heights
         aside = oversized_tops(heights, calibration, self.config.segment, spikes.max_spike_px,
                                calibration.z_scale_mm)
-        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin)
+        floor = self.floor(heights)
+        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin, floor)
+        if box is not None:   # what is wide inside the bin, above its floor, is parts touching at one height
+            aside &= ~above_the_floor_inside(heights, box, calibration, self.config.rim, floor,
+                                             self.config.floor_clearance_mm)
         exclude = self.region_outside(scan) | aside | rim
         rest = np.where(exclude, np.nan, heights)
         if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:

@@ -221,9 +221,15 @@ def frame_in_layers(heights: np.ndarray, wide: np.ndarray, calibration: Calibrat
 
 
 def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibration, config: RimConfig,
-                  bin: Bin | None = None) -> tuple[np.ndarray, InnerBox | None]:
+                  bin: Bin | None = None, floor_mm: float | None = None) -> tuple[np.ndarray, InnerBox | None]:
     """Pixels no part is looked for in because they are the bin's: outside a given bin, or outside the
-    frame that the highest of the wide tops set aside (`aside`) make.
+    frame that the wide tops set aside (`aside`) make: their highest layer (`top_layer`), or, given the
+    floor, the highest layer above it that makes one (`frame_in_layers`).
+
+    Layer by layer, a rim is found below parts that stand wider than any part's top where they
+    touch at one height, which the segmentation set aside above it (two brackets standing on
+    their edges, leaning on each other, the last two of a sequence: development bracket
+    seq01-0006 of seeds 2500000).
 
     Returns
     -------
@@ -233,8 +239,26 @@ def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibrati
     """
     if bin is not None:
         box = InnerBox.of_bin(bin)
-    else:
+    elif floor_mm is None:
         box = estimate_inner_box(top_layer(heights, aside, config.layer_mm), calibration, config)
+    else:
+        box = frame_in_layers(heights, aside, calibration, config, floor_mm)
     if box is None:
         return np.zeros(heights.shape, bool), None
     return box.outside(heights.shape, calibration, config.margin_mm), box
+
+
+def above_the_floor_inside(heights: np.ndarray, box: InnerBox, calibration: Calibration, config: RimConfig,
+                           floor_mm: float, clearance_mm: float) -> np.ndarray:
+    """(H, W) bool: pixels inside the bin (`box`, less `config.margin_mm`) more than `clearance_mm` above the
+    floor: nothing but parts lies there.
+
+    A top wider than any part's is set aside by the segmentation as the bin's
+    (`segment.oversized_tops`); inside the bin, above its floor, it is parts that touch at
+    one height: two dowels lying in a V, two brackets standing on their edges leaning on
+    each other (development seeds 2500000: dowel rim-0008 and seq04-0000 to -0004, washer
+    rim-0000, -0002 and -0005, nut seq00-0002; the last two brackets of bracket seq01-0006,
+    no pick, as the floor was set aside after them and nothing was left).
+    """
+    with np.errstate(invalid="ignore"):
+        return ~box.outside(heights.shape, calibration, config.margin_mm) & (heights > floor_mm + clearance_mm)

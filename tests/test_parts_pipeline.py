@@ -655,6 +655,29 @@ def test_a_doubtful_pick_that_explains_its_segment_is_picked_before_one_far_off_
     assert match.free and match.errors["mssd_mm"] < COARSE_MSSD_MM["bracket"]
 
 
+def test_parts_touching_at_one_height_inside_the_bin_are_not_set_aside_as_the_bin_s(bracket, bracket_locator_60deg):
+    # the last two brackets of a sequence, standing on their edges and leaning on each other: their tops, touching
+    # at one height, were wider than any part's top and set aside as the bin's, then the rim below them and the
+    # floor, and nothing was left to segment (development bracket seq01-0006 of seeds 2500000, simulated here as the
+    # benchmark does: no pick). The rim is found below them (`rim.frame_in_layers`), and inside it, above the
+    # floor, what is wide is parts (`rim.above_the_floor_inside`)
+    from benchmarks.parts import RIM_MM
+
+    scene = benchmark_sequence_scene(bracket, 2504001, 6)
+    locator = bracket_locator_60deg
+    state = locator.prepare(scene.scan)
+    model = PosedModel(bracket.mesh)
+    seen = np.isfinite(state.heights)
+    for instance in scene.truth["instances"]:
+        on_it = np.isfinite(model.heights(np.asarray(instance["pose"]), state.calibration)) & seen
+        assert on_it.sum() > 100 and state.exclude[on_it].mean() < 0.05
+    rim = seen & (state.heights > state.floor_mm + 0.5 * RIM_MM)
+    rim &= ~np.any([np.isfinite(model.heights(np.asarray(r["pose"]), state.calibration))
+                    for r in scene.truth["instances"]], axis=0)
+    assert state.exclude[rim].mean() > 0.95                                  # the walls' tops stay the bin's
+    assert locator.locate(scene.scan).candidates                             # something to search
+
+
 def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_templates_view():
     # a bolt lying 8 mm above a 12 mm rim: the top-down search finds no rim; once a part fails, the rim is found
     # layer by layer and no part is segmented on it (plate rim-0002 of seeds 160000: five of six candidates were
