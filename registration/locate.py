@@ -794,12 +794,18 @@ class Locator:
         return refined
 
     def slid(self, state: ScanState, refined: Refinement, verdict) -> Refinement | None:
-        """A refined pose of a part not sampled as round slid within the directions ICP could not observe, as far
-        as the NCC search may have put it off (`RoughConfig.search_mm`), to where its footprint agrees with the
-        scan most (`slide_in_plane`, on a gain of `RefineConfig.slide_min_gain`), and refined again from there;
-        None where it does not move, or where the scan agrees with it slid over less than
-        `LocateConfig.slide_min_confidence`. `verdict` is the depth check's on `refined.pose`
-        (its model raycast there is the one slid).
+        """A refined pose slid within the directions ICP could not observe, as far as the NCC search may have put
+        it off (`RoughConfig.search_mm`), to where its footprint agrees with the scan most (`slide_in_plane`, on
+        a gain of `RefineConfig.slide_min_gain`), and refined again from there; None where it does not move, or
+        where the scan agrees with it slid over less than `LocateConfig.slide_min_confidence`. `verdict` is the
+        depth check's on `refined.pose` (its model raycast there is the one slid).
+
+        A part sampled as round is slid so only where two directions are left (its flat top up:
+        a bushing standing on its flange, a washer lying flat); along one, `refine` slid it
+        already (`slide_to_agree`). The last bushing of a sequence, standing by the bin's wall,
+        its flange's far side in the wall's band of missing data, was laid 0.5 mm off by the
+        outline and refused, 4.8 % seen covered where its flange's model lay on the ring's scan
+        (development bushing seq01-0007 of seeds 2500000: no pick; the truth is accepted at 0.97).
 
         Refined again with the scan points near it there: ICP and the outline turn it (a
         channel's flat web and wall tops show ICP nothing of its turn about the vertical),
@@ -808,7 +814,7 @@ class Locator:
         of the band of missing data its far end lay in, 1.4 mm off, where 1 % less of its
         footprint agreed with the scan).
         """
-        if self.symmetry.continuous or not refined.unobserved:
+        if not refined.unobserved or (self.symmetry.continuous and shown_directions(refined.weak).shape[1] < 2):
             return None
         reach, agree_mm = self.config.rough.search_mm, self.config.verify.agree_mm
         pose = slide_in_plane(refined.pose, refined.weak, state.heights, verdict.model_heights, state.calibration,

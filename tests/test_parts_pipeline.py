@@ -1002,6 +1002,27 @@ def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_
     assert mssd(refined.pose, truth, dowel.mesh.vertices, dowel.symmetry) < 0.5
 
 
+def test_a_standing_bushing_its_flat_top_off_in_the_plane_is_slid_back_where_its_footprint_agrees():
+    # the last bushing of a sequence, standing on its flange by the bin's wall, the flange's far side in the wall's
+    # band of missing data: its flat tops tell ICP nothing of where it stands, the outline left it 0.5 mm off,
+    # 4.8 % seen covered where the flange's model lay on the ring's scan, refused, and the scan got no pick
+    # (development bushing seq01-0007 of seeds 2500000, simulated here as the benchmark does). A part sampled as
+    # round is slid in the plane where two directions are left (`Locator.slid`)
+    bushing = zoo_part("bushing")
+    scene = benchmark_sequence_scene(bushing, 2554001, 7)
+    truth = np.asarray(scene.truth["instances"][0]["pose"])
+    locator = coarse_locator(bushing, STEP_DEG["bushing"])
+    state = locator.prepare(scene.scan)
+    start = truth.copy()
+    start[1, 3] += 1.0                                                      # away from the wall
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    verdict = locator.verdict(state, refined.pose)
+    assert refined.unobserved == 2 and not verdict.accepted
+    slid = locator.slid(state, refined, verdict)
+    assert slid is not None and locator.slid_better(locator.verdict(state, slid.pose), verdict)
+    assert mssd(slid.pose, truth, bushing.mesh.vertices, bushing.symmetry) < 0.1
+
+
 def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_for_further_parts():
     # development bracket rim-0003 of seeds 1400000, simulated here as the benchmark does: the first candidate's
     # mask held three brackets, the two free ones and one beneath them. The pose of the one beneath was accepted,
