@@ -256,7 +256,7 @@ def above_the_floor_inside(heights: np.ndarray, box: InnerBox, calibration: Cali
     A top wider than any part's is set aside by the segmentation as the bin's
     (`segment.oversized_tops`); inside the bin, above its floor, it is parts that touch at
     one height: two dowels lying in a V, two brackets standing on their edges leaning on
-    each other (development seeds 2500000: dowel rim-0008 and seq04-0000 to -0004, washer
+    each other (development seeds 2500000: dowel rim-0008 and seq04-0000, -0001, -0003, -0004, washer
     rim-0000, -0002 and -0005, nut seq00-0002; the last two brackets of bracket seq01-0006,
     no pick, as the floor was set aside after them and nothing was left).
     """

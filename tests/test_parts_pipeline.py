@@ -298,8 +298,11 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     # development channel seq00-0001 of seeds 180000: a channel on its back, lying on another part, was taken for
     # one on its side, the outer face of its upper wall laid on the web and the two walls beside left unexplained
     # (24 mm off, accepted at 0.96); the right pose, accepted and explaining more, was among the wider search's
-    # templates. Here NCC's first hypothesis is made that pose on its side.
+    # templates. Here NCC's first hypothesis is made that pose on its side, and refining it leaves it there: ICP does
+    # (its wall's flat face shows ICP nothing of where it lies sideways), and the outline lays it 3 mm over, where the
+    # scan refutes it, on one machine and not on another (their arithmetic decides between two edges)
     from registration.locate import StageTimer
+    from registration.refine import refine_pose
     from registration.rough import Hypothesis
     from registration.segment import Candidate
 
@@ -318,6 +321,11 @@ def test_an_accepted_pose_that_explains_little_of_its_candidate_is_searched_wide
     class FirstOnItsSide(Locator):
         def rough(self, state, grouping, exhaustive=False, wider=False, ranking=None, piece=False):
             return super().rough(state, grouping, exhaustive, wider, ranking) if wider else [first]
+
+        def refine(self, state, points, rough_pose):
+            if rough_pose is side:
+                return refine_pose(points, side, self.surface, self.config.refine)     # ICP alone
+            return super().refine(state, points, rough_pose)
 
     located = FirstOnItsSide(database)
     state = located.prepare(scene.scan)
@@ -980,7 +988,7 @@ def test_a_channel_placed_far_along_its_length_into_missing_data_is_slid_back_on
     start[:3, 3] = truth[:3, 3] + (-1.47, -7.8, -0.22)
     refined, verdict, estimate, accepted = refined_and_slid(locator, scene.scan, truth, start)
     assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 7.0 and not verdict.accepted
-    assert accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5
+    assert accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < RIGHT_MSSD_MM
 
 
 def test_a_lying_dowel_off_along_its_axis_is_slid_to_where_its_footprint_agrees_with_the_scan():
