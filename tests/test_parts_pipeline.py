@@ -1213,7 +1213,10 @@ def test_of_doubtful_picks_a_free_one_explaining_most_of_its_segment_comes_befor
                           "(mean height within floor_clearance_mm of the floor) picks it 0.50 mm off at 0.975, and on "
                           "development seq03-0000 of 2100000 gave a cleaner segment whose poses' explanations let a "
                           "bracket 3 % covered come first (Locator.rank: of doubtful picks, one that explains its segment "
-                          "first), no pick -> confidently wrong: not landed until the rank tells them apart, 2026-12-24")
+                          "first), no pick -> confidently wrong: not landed until the rank tells them apart, 2026-12-24. "
+                          "Retried on the rank of 3d23ac3 (2026-12-25): seq03-0000 of 2100000 right (0.08 mm), every first "
+                          "pick of 2400000 and 2500000 alike, but development channel rim-0005 of 2200000 right -> 1.10 mm "
+                          "off (another channel found first, not doubtful): not landed")
 def test_the_last_bracket_standing_on_its_edges_round_a_pocket_of_floor_is_picked(bracket_default_database):
     bracket = zoo_part("bracket")
     scene = benchmark_sequence_scene(bracket, 2304000 + 3, 7)
