@@ -15,7 +15,10 @@ is the corner of a rim. So the search is kept inside the bin:
 - where parts lie heaped above the rim, the top-down search stops at them and sets
   nothing aside: once a part fails there, the wide surfaces at every height are looked
   at, layer by layer (`frame_in_layers`), and no part is segmented outside the frame
-  found (`registration.locate.Locator.look_for_rim`).
+  found (`registration.locate.Locator.look_for_rim`);
+- inside the bin, above its floor, nothing is the bin's: what the segmentation set aside
+  there as wider than any part's top is parts touching at one height, and is given back
+  (`above_the_floor_inside`).
 """
 
 from __future__ import annotations
