@@ -508,8 +508,7 @@ class Locator:
         floor = self.floor(heights)
         rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin, floor)
         if box is not None:   # what is wide inside the bin, above its floor, is parts touching at one height
-            aside &= ~above_the_floor_inside(heights, box, calibration, self.config.rim, floor,
-                                             self.config.floor_clearance_mm)
+            aside &= ~above_the_floor_inside(heights, rim, floor, self.config.floor_clearance_mm)
         exclude = self.region_outside(scan) | aside | rim
         rest = np.where(exclude, np.nan, heights)
         if exclude.any() and np.isfinite(rest).sum() > spikes.max_spike_px:

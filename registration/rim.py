@@ -251,10 +251,10 @@ def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibrati
     return box.outside(heights.shape, calibration, config.margin_mm), box
 
 
-def above_the_floor_inside(heights: np.ndarray, box: InnerBox, calibration: Calibration, config: RimConfig,
-                           floor_mm: float, clearance_mm: float) -> np.ndarray:
-    """(H, W) bool: pixels inside the bin (`box`, less `config.margin_mm`) more than `clearance_mm` above the
-    floor: nothing but parts lies there.
+def above_the_floor_inside(heights: np.ndarray, outside: np.ndarray, floor_mm: float,
+                           clearance_mm: float) -> np.ndarray:
+    """(H, W) bool: pixels inside the bin (not `outside`, as `rim_exclusion` gives it) more than `clearance_mm`
+    above the floor: nothing but parts lies there.
 
     A top wider than any part's is set aside by the segmentation as the bin's
     (`segment.oversized_tops`); inside the bin, above its floor, it is parts that touch at
@@ -264,4 +264,4 @@ def above_the_floor_inside(heights: np.ndarray, box: InnerBox, calibration: Cali
     no pick, as the floor was set aside after them and nothing was left).
     """
     with np.errstate(invalid="ignore"):
-        return ~box.outside(heights.shape, calibration, config.margin_mm) & (heights > floor_mm + clearance_mm)
+        return ~outside & (heights > floor_mm + clearance_mm)
