@@ -506,7 +506,7 @@ class Locator:
         aside = oversized_tops(heights, calibration, self.config.segment, spikes.max_spike_px,
                                calibration.z_scale_mm)
         floor = self.floor(heights)
-        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, self.config.bin, floor)
+        rim, box = rim_exclusion(heights, aside, calibration, self.config.rim, floor, self.config.bin)
         if box is not None:   # what is wide inside the bin, above its floor, is parts touching at one height
             aside &= ~above_the_floor_inside(heights, rim, floor, self.config.floor_clearance_mm)
         exclude = self.region_outside(scan) | aside | rim

@@ -224,10 +224,10 @@ def frame_in_layers(heights: np.ndarray, wide: np.ndarray, calibration: Calibrat
 
 
 def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibration, config: RimConfig,
-                  bin: Bin | None = None, floor_mm: float | None = None) -> tuple[np.ndarray, InnerBox | None]:
+                  floor_mm: float, bin: Bin | None = None) -> tuple[np.ndarray, InnerBox | None]:
     """Pixels no part is looked for in because they are the bin's: outside a given bin, or outside the
-    frame that the wide tops set aside (`aside`) make: their highest layer (`top_layer`), or, given the
-    floor, the highest layer above it that makes one (`frame_in_layers`).
+    frame that the wide tops set aside (`aside`) make: the highest layer of them above the floor
+    (`floor_mm`) that makes one (`frame_in_layers`).
 
     Layer by layer, a rim is found below parts that stand wider than any part's top where they
     touch at one height, which the segmentation set aside above it (two brackets standing on
@@ -240,12 +240,7 @@ def rim_exclusion(heights: np.ndarray, aside: np.ndarray, calibration: Calibrati
     box : InnerBox or None
         The bin's inside, if a bin was given or found.
     """
-    if bin is not None:
-        box = InnerBox.of_bin(bin)
-    elif floor_mm is None:
-        box = estimate_inner_box(top_layer(heights, aside, config.layer_mm), calibration, config)
-    else:
-        box = frame_in_layers(heights, aside, calibration, config, floor_mm)
+    box = InnerBox.of_bin(bin) if bin is not None else frame_in_layers(heights, aside, calibration, config, floor_mm)
     if box is None:
         return np.zeros(heights.shape, bool), None
     return box.outside(heights.shape, calibration, config.margin_mm), box

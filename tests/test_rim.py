@@ -52,7 +52,7 @@ def test_every_piece_of_the_rim_is_set_aside_even_a_corner_cut_off_by_missing_da
     corner = np.zeros(heights.shape, bool)
     corner[:36, :36] = np.isfinite(heights[:36, :36]) & (heights[:36, :36] > 25.0)
     assert corner.sum() > 20 and not (aside & corner).any()   # the oversized-top test alone misses the corner
-    exclude, box = rim_exclusion(heights, aside, CALIBRATION, CONFIG)
+    exclude, box = rim_exclusion(heights, aside, CALIBRATION, CONFIG, bin.floor_z_mm)
     assert box is not None
     assert exclude[corner].all()
     # ...and the bolt inside the bin stays searchable
@@ -64,7 +64,7 @@ def test_every_piece_of_the_rim_is_set_aside_even_a_corner_cut_off_by_missing_da
 def test_an_empty_floor_or_a_scene_without_walls_is_no_bin():
     floor = np.full(CALIBRATION.shape, 10.0)
     assert estimate_inner_box(wide_tops(floor), CALIBRATION, CONFIG) is None
-    exclude, box = rim_exclusion(floor, wide_tops(floor), CALIBRATION, CONFIG)
+    exclude, box = rim_exclusion(floor, wide_tops(floor), CALIBRATION, CONFIG, floor_mm=10.0)
     assert box is None and not exclude.any()
 
 
@@ -93,7 +93,7 @@ def test_a_rim_under_parts_heaped_above_it_is_found_layer_by_layer():
     poses = np.array([lying_pose(bolt.mesh, 45.0, 50.0, 30.0, floor=bin.rim_z_mm + 8.0)])
     scene = scan_pile(bolt, poses, SceneConfig(bin=bin, bin_walls=True), np.random.default_rng(3), name="rim")
     heights = scene.scan.heights
-    exclude, box = rim_exclusion(heights, wide_tops(heights), CALIBRATION, CONFIG)
+    exclude, box = rim_exclusion(heights, wide_tops(heights), CALIBRATION, CONFIG, bin.floor_z_mm)
     assert box is None and not exclude.any()
     segment = SegmentConfig.for_part(24.0, np.array([300, 600]), CALIBRATION)
     box = frame_in_layers(heights, wide_surfaces(heights, CALIBRATION, segment), CALIBRATION, CONFIG,
