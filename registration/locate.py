@@ -799,6 +799,12 @@ class Locator:
         where the scan agrees with it slid over less than `LocateConfig.slide_min_confidence`. `verdict` is the
         depth check's on `refined.pose` (its model raycast there is the one slid).
 
+        Where ICP observed every direction, the pose is slid along the one it observed least
+        (`Refinement.least`): a channel open side up, its length pinned only by the end faces,
+        was left 3 mm along it by a rough pose that far off, beyond the reach of ICP's
+        correspondences (2 mm), at 0.90; slid, the scan agrees with it at 1.00 (development
+        channel rim-0007 of seeds 2600000: 3.1 mm off, picked).
+
         A part sampled as round is slid so only where two directions are left (its flat top up:
         a bushing standing on its flange, a washer lying flat); along one, `refine` slid it
         already (`slide_to_agree`). The last bushing of a sequence, standing by the bin's wall,
@@ -813,10 +819,11 @@ class Locator:
         of the band of missing data its far end lay in, 1.4 mm off, where 1 % less of its
         footprint agreed with the scan).
         """
-        if not refined.unobserved or (self.symmetry.continuous and shown_directions(refined.weak).shape[1] < 2):
+        if self.symmetry.continuous and shown_directions(refined.weak).shape[1] < 2:
             return None
+        directions = refined.weak if refined.unobserved else refined.least
         reach, agree_mm = self.config.rough.search_mm, self.config.verify.agree_mm
-        pose = slide_in_plane(refined.pose, refined.weak, state.heights, verdict.model_heights, state.calibration,
+        pose = slide_in_plane(refined.pose, directions, state.heights, verdict.model_heights, state.calibration,
                               reach, agree_mm, self.config.refine.slide_min_gain)
         if pose is refined.pose or self.verdict(state, pose).confidence < self.config.slide_min_confidence:
             return None

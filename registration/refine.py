@@ -110,6 +110,10 @@ class Refinement:
         Whether the bound on the motion from the rough pose was hit.
     weak : (3, n) ndarray
         Those directions, as unit columns (scanner frame).
+    least : (3, 1) ndarray
+        The translation direction the visible surface observes least, observed or not (a
+        channel's length, pinned only by its ends), as a unit column; (3, 0) where ICP kept
+        too few correspondences to tell.
     """
 
     pose: np.ndarray
@@ -118,6 +122,7 @@ class Refinement:
     unobserved: int
     clamped: bool
     weak: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))
+    least: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))
 
 
 class ModelSurface:
@@ -170,7 +175,17 @@ def refine_pose(scan_points: np.ndarray, rough_pose: np.ndarray, surface: ModelS
     pose = np.linalg.inv(estimate)
     normals = surface.normals[target_index][pairs[:, 1]] @ pose[:3, :3].T if len(pairs) else np.zeros((0, 3))
     guarded, weak, clamped = guard_translation(rough_pose, pose, normals, config)
-    return Refinement(guarded, fitness, rmse, weak.shape[1], clamped, weak)
+    return Refinement(guarded, fitness, rmse, weak.shape[1], clamped, weak, least_observed(normals))
+
+
+def least_observed(normals: np.ndarray) -> np.ndarray:
+    """The translation direction that correspondences with these normals (N, 3) observe least: the eigenvector
+    of ``sum(n n^T)`` with the least eigenvalue (`guard_translation`), a unit (3, 1) column; (3, 0) for fewer
+    than three normals."""
+    if len(normals) < 3:
+        return np.zeros((3, 0))
+    _, vectors = np.linalg.eigh(normals.T @ normals)   # eigenvalues ascending
+    return vectors[:, :1]
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
