@@ -1031,6 +1031,30 @@ def test_a_standing_bushing_its_flat_top_off_in_the_plane_is_slid_back_where_its
     assert mssd(slid.pose, truth, bushing.mesh.vertices, bushing.symmetry) < 0.1
 
 
+def test_a_channel_left_off_along_its_length_by_its_rough_pose_is_slid_along_the_direction_icp_observed_least():
+    # a channel open side up by the bin's wall, its length pinned only by its end faces: a rough pose 3 mm off along
+    # it is beyond ICP's correspondences (2 mm), which kept it there at 0.90, and it was picked 3.1 mm off
+    # (development channel rim-0007 of seeds 2600000, simulated here as the benchmark does). ICP observed every
+    # direction; the pose is slid along the one it observed least (`Refinement.least`)
+    channel = zoo_part("channel")
+    scene = benchmark_scene(channel, "rim", 2621007)
+    truth = np.asarray(scene.truth["instances"][6]["pose"])
+    assert scene.truth["instances"][6]["pickable"]
+    locator = coarse_locator(channel, STEP_DEG["channel"])
+    state = locator.prepare(scene.scan)
+    length = truth[:3, int(np.argmax(np.ptp(channel.mesh.vertices, axis=0)))]
+    start = truth.copy()
+    start[:3, 3] += 3.0 * length                                          # as the rough pose left it
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    verdict = locator.verdict(state, refined.pose)
+    assert refined.unobserved == 0 and verdict.confidence < locator.config.verify.sure_confidence
+    assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 2.0
+    assert abs(float(refined.least[:, 0] @ length)) > 0.9
+    slid = locator.slid(state, refined, verdict)
+    assert slid is not None and locator.slid_better(locator.verdict(state, slid.pose), verdict)
+    assert mssd(slid.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5
+
+
 def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_for_further_parts():
     # development bracket rim-0003 of seeds 1400000, simulated here as the benchmark does: the first candidate's
     # mask held three brackets, the two free ones and one beneath them. The pose of the one beneath was accepted,
