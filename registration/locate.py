@@ -448,6 +448,7 @@ class Locator:
                 break
             result.candidates.append(candidate)
             estimate, accepted, score = None, False, -np.inf
+            spared = np.zeros(candidate.mask.shape, bool)   # pieces the scan accepts a pose of, though not surely
             for retry, grouping in enumerate(candidate.groupings):  # the next grouping only if the one before fails
                 if accepted:
                     break
@@ -457,6 +458,9 @@ class Locator:
                                                                  or_explained=grouping is candidate.regrouped)
                 result.searches.append(Search(len(result.candidates) - 1, candidate.name_of(grouping),
                                               int(grouping.sum()), found, found_accepted, found_score))
+                with timer("icp"):
+                    if self.spares(state, candidate, grouping, found, found_accepted):
+                        spared |= grouping
                 # a pose refused stands for the candidate (its footprint set aside) as algorithm 2 had it, a guessed
                 # grouping's only where nothing else does
                 if found is not None and (found_accepted or estimate is None
@@ -485,7 +489,8 @@ class Locator:
                     self.look_for_rim(state)
             if estimate is not None:
                 (result.picks if accepted and not self.refused(estimate) else result.rejected).append(estimate)
-            state.set_aside(self.searched(candidate, estimate, accepted, score), self.config.source_margin_px)
+            aside = self.searched(candidate, estimate, accepted, score)
+            state.set_aside(aside if accepted else aside & ~spared, self.config.source_margin_px)
             if sum(not self.doubtful(p) for p in result.picks) >= self.config.max_picks:
                 break
         # top down as found, but a pick that may lie under something comes after those that do not
@@ -967,12 +972,25 @@ class Locator:
         (development bracket rim-0003 of seeds 1400000: one mask over three brackets, the two free ones and one
         beneath them; the one beneath was found, doubtful, explaining 27 % of the mask, and the free two set
         aside with it: the doubtful one was picked). A pose refused explains nothing for certain: its candidate
-        is set aside whole."""
+        is set aside whole, but for the pieces `spares` leaves to later candidates."""
         if estimate is None:
             return candidate.mask
         if accepted and not self.explains(score):
             return estimate.footprint
         return candidate.mask | estimate.footprint
+
+    def spares(self, state: ScanState, candidate: Candidate, grouping: np.ndarray, found: PoseEstimate | None,
+               accepted: bool) -> bool:
+        """Whether a piece of a candidate is left to later candidates where the candidate is refused: the depth check
+        accepted the pose found from it, which was refused only as not sure (`surely`: a piece is a guess at a
+        part's extent).
+
+        Segmented again on its own, a piece is a grouping the algorithms made, and a pose of it
+        is taken as any is: a channel, its scan full of dropouts, was posed right from a piece of
+        the first candidate's mask at 0.95 (not sure), refused, set aside with the mask, and the
+        scan got no pick (development channel crowded-0000 of seeds 2600000)."""
+        return (found is not None and not accepted and candidate.is_piece(grouping)
+                and self.verdict(state, found.pose).accepted)
 
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
