@@ -1055,6 +1055,21 @@ def test_a_channel_left_off_along_its_length_by_its_rough_pose_is_slid_along_the
     assert mssd(slid.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5
 
 
+def test_a_piece_whose_pose_the_scan_accepts_though_not_surely_is_left_to_later_candidates():
+    # the one free channel of a crowded bin, its scan full of dropouts, was posed right from a piece of the first
+    # candidate's mask at 0.95, refused as not sure (a piece is a guess at a part's extent), and set aside with the
+    # mask: the scan got no pick (development channel crowded-0000 of seeds 2600000, simulated here as the
+    # benchmark does; so on the suite's 15 deg database too). The piece is left to later candidates
+    channel = zoo_part("channel")
+    scene = benchmark_scene(channel, "crowded", 2622000)
+    assert [r["id"] for r in scene.truth["instances"] if r["pickable"]] == [13]
+    result = coarse_locator(channel, STEP_DEG["channel"]).locate(scene.scan)
+    assert result.picks
+    match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, channel.mesh.vertices,
+                       channel.symmetry)
+    assert match.instance == 13 and match.errors["mssd_mm"] < COARSE_MSSD_MM["channel"]
+
+
 def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_for_further_parts():
     # development bracket rim-0003 of seeds 1400000, simulated here as the benchmark does: the first candidate's
     # mask held three brackets, the two free ones and one beneath them. The pose of the one beneath was accepted,
