@@ -713,6 +713,13 @@ def test_a_rim_below_heaped_parts_is_kept_out_of_segmentation_not_out_of_the_tem
     np.testing.assert_array_equal(state.searchable(), searchable)
 
 
+def icp_then_slide(locator: Locator, state, start: np.ndarray) -> tuple:
+    """ICP from `start` (`Locator.refine`), the depth check's verdict on it, and the pose `Locator.slid` makes of it."""
+    refined = locator.refine(state, locator.source_points(state, start), start)
+    verdict = locator.verdict(state, refined.pose)
+    return refined, verdict, locator.slid(state, refined, verdict)
+
+
 def coarse_locator(part, step_deg: float) -> Locator:
     """A locator on a database of `part` far coarser than build-db's, for tests of what follows the search."""
     return Locator(build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=step_deg), part_name=part.name))
@@ -1023,10 +1030,8 @@ def test_a_standing_bushing_its_flat_top_off_in_the_plane_is_slid_back_where_its
     state = locator.prepare(scene.scan)
     start = truth.copy()
     start[1, 3] += 1.0                                                      # away from the wall
-    refined = locator.refine(state, locator.source_points(state, start), start)
-    verdict = locator.verdict(state, refined.pose)
+    refined, verdict, slid = icp_then_slide(locator, state, start)
     assert refined.unobserved == 2 and not verdict.accepted
-    slid = locator.slid(state, refined, verdict)
     assert slid is not None and locator.slid_better(locator.verdict(state, slid.pose), verdict)
     assert mssd(slid.pose, truth, bushing.mesh.vertices, bushing.symmetry) < 0.1
 
@@ -1045,12 +1050,10 @@ def test_a_channel_left_off_along_its_length_by_its_rough_pose_is_slid_along_the
     length = truth[:3, int(np.argmax(np.ptp(channel.mesh.vertices, axis=0)))]
     start = truth.copy()
     start[:3, 3] += 3.0 * length                                          # as the rough pose left it
-    refined = locator.refine(state, locator.source_points(state, start), start)
-    verdict = locator.verdict(state, refined.pose)
+    refined, verdict, slid = icp_then_slide(locator, state, start)
     assert refined.unobserved == 0 and verdict.confidence < locator.config.verify.sure_confidence
     assert mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 2.0
     assert abs(float(refined.least[:, 0] @ length)) > 0.9
-    slid = locator.slid(state, refined, verdict)
     assert slid is not None and locator.slid_better(locator.verdict(state, slid.pose), verdict)
     assert mssd(slid.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.5
 
