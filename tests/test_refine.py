@@ -13,7 +13,7 @@ from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.metrics import axis_error_deg, rotation_error_deg, translation_error_mm
 from registration.refine import (ModelSurface, RefineConfig, agreeing_pixels, align_outline, best_spin, guard_translation,
-                                 refine_pose, slide_in_plane)
+                                 least_observed, refine_pose, slide_in_plane)
 from registration.verify import PosedModel
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -109,6 +109,20 @@ def test_refine_pose_leaves_a_right_pose_where_it_is(bolt, config, surface):
     refined = refine_pose(_scan_points(bolt, truth), truth, surface, config)
     assert translation_error_mm(refined.pose, truth) < 0.05
     assert rotation_error_deg(refined.pose, truth, HEX) < 0.1
+
+
+# -- least_observed -----------------------------------------------------------------------------------------------
+def test_the_least_observed_direction_of_a_prism_seen_from_above_is_its_length():
+    # a channel open side up, along y: its walls' sides face x, its tops z, and only its two end faces y
+    rng = np.random.default_rng(5)
+    turn = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    normals = np.vstack([np.tile([[1.0, 0, 0], [-1.0, 0, 0]], (200, 1)), np.tile([[0, 0, 1.0]], (400, 1)),
+                         np.tile([[0, 1.0, 0], [0, -1.0, 0]], (15, 1))])
+    normals = normals + rng.normal(0.0, 0.05, normals.shape)
+    least = least_observed(normals @ turn.T)
+    assert least.shape == (3, 1)
+    assert abs(float(least[:, 0] @ (turn @ [0.0, 1.0, 0.0]))) > 0.99
+    assert least_observed(normals[:2]).shape == (3, 0)
 
 
 # -- guard_translation --------------------------------------------------------------------------------------------
