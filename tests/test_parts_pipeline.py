@@ -13,6 +13,7 @@ from registration.locate import LocateConfig, Locator, explanation_score, unexpl
 from registration.match import match_pick
 from registration.metrics import mssd, rotation_error_deg
 from registration.pose import PoseEstimate
+from registration.segment import segment_topmost
 from registration.verify import PosedModel, VerifyConfig, verify_pose
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
@@ -721,8 +722,17 @@ def icp_then_slide(locator: Locator, state, start: np.ndarray) -> tuple:
 
 
 def coarse_locator(part, step_deg: float) -> Locator:
-    """A locator on a database of `part` far coarser than build-db's, for tests of what follows the search."""
-    return Locator(build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=step_deg), part_name=part.name))
+    """A locator on a database of `part` far coarser than build-db's, for tests of what follows the search; the
+    database is built once per mesh and step for the whole suite (tests change a locator's configuration, never its
+    database)."""
+    key = (part.mesh.identifier_hash, part.name, step_deg)
+    if key not in COARSE_DATABASES:
+        COARSE_DATABASES[key] = build_database(part.mesh, Calibration(), DatabaseConfig(step_deg=step_deg),
+                                               part_name=part.name)
+    return Locator(COARSE_DATABASES[key])
+
+
+COARSE_DATABASES: dict = {}
 
 
 def test_a_plate_on_its_edge_whose_holes_the_scanner_cannot_see_is_flagged_ambiguous():
@@ -1071,6 +1081,30 @@ def test_a_piece_whose_pose_the_scan_accepts_though_not_surely_is_left_to_later_
     match = match_pick(result.picks[0].pose, result.picks[0].rough_pose, scene.truth, channel.mesh.vertices,
                        channel.symmetry)
     assert match.instance == 13 and match.errors["mssd_mm"] < COARSE_MSSD_MM["channel"]
+
+
+def test_a_bracket_whose_leg_runs_down_to_the_floor_is_handed_on_without_the_floor():
+    # the last bracket of a sequence lies by the bin's wall, its leg sloping down to the floor without a jump: with
+    # neither algorithm making a part of the top, the surface at the peak was handed on, the floor round the bracket
+    # with it (17 344 px, three quarters of them on the floor), and refused; nothing else was left (development bracket
+    # seq04-0007 of seeds 2700000, no pick, simulated here as the benchmark does). It is handed on without the floor
+    bracket = zoo_part("bracket")
+    scene = benchmark_sequence_scene(bracket, 2704004, 7)
+    truth = np.asarray(scene.truth["instances"][0]["pose"])
+    locator = coarse_locator(bracket, STEP_DEG["bracket"])
+    state = locator.prepare(scene.scan)
+    segment, floor = locator.config.segment, locator.floor_pixels(state)
+    model = locator.model.heights(truth, state.calibration)
+    on_bracket = np.isfinite(model) & (np.abs(state.heights - model) < locator.config.verify.agree_mm)
+    with_floor = segment_topmost(state.heights, state.calibration, segment, state.unsegmented(),
+                                 locator.config.spikes.max_spike_px)
+    assert with_floor.algorithm == 0 and (with_floor.mask & floor).sum() > 0.7 * with_floor.mask.sum()
+    candidate = segment_topmost(state.heights, state.calibration, segment, state.unsegmented(),
+                                locator.config.spikes.max_spike_px, floor=floor)
+    assert not (candidate.mask & floor).any()
+    assert (candidate.mask & on_bracket).sum() > 0.9 * (on_bracket & ~floor).sum()
+    picks = locator.locate(scene.scan).picks
+    assert picks and mssd(picks[0].pose, truth, bracket.mesh.vertices, bracket.symmetry) < COARSE_MSSD_MM["bracket"]
 
 
 def test_the_rest_of_a_segment_an_accepted_pose_leaves_unexplained_is_searched_for_further_parts():
