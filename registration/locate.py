@@ -124,7 +124,7 @@ class LocateConfig:
         part lies so low, and what is left is the floor (development bracket crowded-0008
         of seeds 1100000: four candidates cut out of the floor, 3 s, none a part). Nor is
         what lies this near the floor handed on with the top where neither of the thesis's
-        algorithms makes a part of it (`floor_pixels`).
+        algorithms makes a part of it (`floor_top`).
     floor_percentile : float
         Without a bin, the floor is this percentile of the scan's heights: its lowest
         surface, above the few spikes below it that spike removal leaves.
@@ -445,7 +445,7 @@ class Locator:
                     self.remove_spikes_at_top(state)
                 candidate = segment_topmost(state.heights, state.calibration, self.config.segment,
                                             state.unsegmented(), self.config.spikes.max_spike_px,
-                                            centred={c.peak for c in result.candidates}, floor=self.floor_pixels(state))
+                                            centred={c.peak for c in result.candidates}, floor_mm=self.floor_top(state))
             if candidate is None or self.on_the_floor(state, candidate):
                 break
             result.candidates.append(candidate)
@@ -994,17 +994,15 @@ class Locator:
         return (found is not None and not accepted and candidate.is_piece(grouping)
                 and self.verdict(state, found.pose).accepted)
 
-    def floor_pixels(self, state: ScanState) -> np.ndarray | None:
-        """(H, W) bool: the floor, what lies within `floor_clearance_mm` of it (no part lies so low), which
-        `segment_topmost` hands on no candidate with; None where no floor is known."""
-        if state.floor_mm is None:
-            return None
-        with np.errstate(invalid="ignore"):
-            return state.heights < state.floor_mm + self.config.floor_clearance_mm
+    def floor_top(self, state: ScanState) -> float | None:
+        """The height (mm) below which nothing but the floor lies: the floor and `floor_clearance_mm` (no part lies
+        so low); None where no floor is known."""
+        return None if state.floor_mm is None else state.floor_mm + self.config.floor_clearance_mm
 
     def on_the_floor(self, state: ScanState, candidate: Candidate) -> bool:
         """Whether the candidate's top lies within `floor_clearance_mm` of the floor: nothing but floor is left."""
-        return state.floor_mm is not None and candidate.top_mm < state.floor_mm + self.config.floor_clearance_mm
+        floor_top = self.floor_top(state)
+        return floor_top is not None and candidate.top_mm < floor_top
 
     def candidate_budget(self, result: LocateResult) -> int:
         """How many candidates the scan may examine: `max_candidates`, and `doubt_candidates` more while it has

@@ -182,10 +182,16 @@ def least_observed(normals: np.ndarray) -> np.ndarray:
     """The translation direction that correspondences with these normals (N, 3) observe least: the eigenvector
     of ``sum(n n^T)`` with the least eigenvalue (`guard_translation`), a unit (3, 1) column; (3, 0) for fewer
     than three normals."""
+    information = observed_information(normals)
+    return np.zeros((3, 0)) if information is None else information[1][:, :1]
+
+
+def observed_information(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The eigenvalues (ascending) and unit eigenvectors (columns) of ``sum(n n^T)`` over correspondences' normals
+    (N, 3): how much they observe a translation along each direction; None for fewer than three normals."""
     if len(normals) < 3:
-        return np.zeros((3, 0))
-    _, vectors = np.linalg.eigh(normals.T @ normals)   # eigenvalues ascending
-    return vectors[:, :1]
+        return None
+    return np.linalg.eigh(normals.T @ normals)
 
 
 def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndarray,
@@ -209,8 +215,9 @@ def guard_translation(rough_pose: np.ndarray, pose: np.ndarray, normals: np.ndar
     guarded = pose.copy()
     shift = pose[:3, 3] - rough_pose[:3, 3]
     weak_directions = np.eye(3)
-    if len(normals) >= 3:
-        values, vectors = np.linalg.eigh(normals.T @ normals)
+    information = observed_information(normals)
+    if information is not None:
+        values, vectors = information
         weak_directions = vectors[:, values < config.observed_ratio * values.max()]
     shift -= weak_directions @ (weak_directions.T @ shift)
     clamped = False

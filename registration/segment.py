@@ -621,7 +621,7 @@ _NEIGHBOURS = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (d
 
 def segment_topmost(heights: np.ndarray, calibration: Calibration, config: SegmentConfig,
                     exclude: np.ndarray | None = None, max_spike_px: int = 100,
-                    centred: Collection[tuple[int, int]] = (), floor: np.ndarray | None = None) -> Candidate | None:
+                    centred: Collection[tuple[int, int]] = (), floor_mm: float | None = None) -> Candidate | None:
     """The topmost part's pixels, following the thesis's two algorithms.
 
     Parameters
@@ -638,9 +638,9 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         The pixels earlier windows were centred on (`Candidate.peak`): a highest pixel that
         is no surface's gets one window; after that, the window is centred on the highest
         point of a surface (`surface_peak`).
-    floor : (H, W) bool ndarray, optional
-        The floor's pixels (within the floor clearance of it): where neither algorithm
-        makes a part of the top, what lies at the peak is handed on without them. A part
+    floor_mm : float, optional
+        What lies lower is the floor (its height and a clearance): where neither algorithm
+        makes a part of the top, what lies at the peak is handed on without it. A part
         whose face slopes down to the floor without a jump is of one surface with it: the
         last bracket of a sequence, lying by the bin's wall, its leg running down to the
         floor, was handed on with the floor round it (17 344 px, three quarters of them
@@ -685,8 +685,11 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         local_peak = (peak[0] - window[0].start, peak[1] - window[1].start)
         at_peak = labels[local_peak]
         chosen = labels == at_peak if at_peak else top_at(local, local_peak, config.edge_jump_mm)
-        if floor is not None and (chosen & ~floor[window]).any():   # (all of it floor: handed on as it is)
-            chosen &= ~floor[window]
+        if floor_mm is not None:
+            with np.errstate(invalid="ignore"):
+                above = chosen & ~(heights[window] < floor_mm)
+            if above.any():   # (all of it floor: handed on as it is)
+                chosen = above
         algorithm, alternative = 0, None
     regrouped = regroup(chosen, fine_all, local, config.fragment_area_px, config.regroup_band())
     mask = _in_scan(chosen, local, window, usable.shape, config)

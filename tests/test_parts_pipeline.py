@@ -1093,14 +1093,15 @@ def test_a_bracket_whose_leg_runs_down_to_the_floor_is_handed_on_without_the_flo
     truth = np.asarray(scene.truth["instances"][0]["pose"])
     locator = coarse_locator(bracket, STEP_DEG["bracket"])
     state = locator.prepare(scene.scan)
-    segment, floor = locator.config.segment, locator.floor_pixels(state)
+    segment, floor_top = locator.config.segment, locator.floor_top(state)
+    floor = state.heights < floor_top
     model = locator.model.heights(truth, state.calibration)
     on_bracket = np.isfinite(model) & (np.abs(state.heights - model) < locator.config.verify.agree_mm)
     with_floor = segment_topmost(state.heights, state.calibration, segment, state.unsegmented(),
                                  locator.config.spikes.max_spike_px)
     assert with_floor.algorithm == 0 and (with_floor.mask & floor).sum() > 0.7 * with_floor.mask.sum()
     candidate = segment_topmost(state.heights, state.calibration, segment, state.unsegmented(),
-                                locator.config.spikes.max_spike_px, floor=floor)
+                                locator.config.spikes.max_spike_px, floor_mm=floor_top)
     assert not (candidate.mask & floor).any()
     assert (candidate.mask & on_bracket).sum() > 0.9 * (on_bracket & ~floor).sum()
     picks = locator.locate(scene.scan).picks
