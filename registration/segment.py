@@ -588,6 +588,26 @@ def beyond_window(labels: np.ndarray, window: tuple[slice, slice], shape: tuple[
     return touching[touching > 0]
 
 
+def floor_labels(labels: np.ndarray, heights: np.ndarray, floor_mm: float) -> np.ndarray:
+    """Labels whose mean height lies below `floor_mm` (the floor and its clearance): floor, no part's.
+
+    Parts that wall a patch of the floor in make it a label of a part's size, cut off from
+    the rest of the floor; a bracket standing on its legs' edges by the bin's wall is such
+    a wall, 2 mm thick, and its edges, dilated, leave it in fragments: algorithm 2 took the
+    floor for the master and grouped them to it, a segment 90 % floor that no pose explained
+    (development bracket seq03-0007 of seeds 2300000, fresh seq00-0007 of 2800000: the last
+    bracket of a sequence, no pick).
+    """
+    present = np.unique(labels[labels > 0])
+    if present.size == 0:
+        return present
+    measured = np.isfinite(heights)
+    sums = ndimage.sum_labels(np.where(measured, heights, 0.0), labels, present)
+    counts = ndimage.sum_labels(measured, labels, present)
+    with np.errstate(invalid="ignore", divide="ignore"):   # (a label is of measured pixels only)
+        return present[sums / counts < floor_mm]
+
+
 # How far `reclaim_edges` grows a mask back over its outline: the pixel an edge is, and the one its dilation takes.
 RECLAIM_PX = 2
 
@@ -639,8 +659,9 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
         is no surface's gets one window; after that, the window is centred on the highest
         point of a surface (`surface_peak`).
     floor_mm : float, optional
-        What lies lower is the floor (its height and a clearance): where neither algorithm
-        makes a part of the top, what lies at the peak is handed on without it. A part
+        What lies lower is the floor (its height and a clearance): algorithm 2 takes no label
+        of it (`floor_labels`), and where neither algorithm makes a part of the top, what lies
+        at the peak is handed on without it. A part
         whose face slopes down to the floor without a jump is of one surface with it: the
         last bracket of a sequence, lying by the bin's wall, its leg running down to the
         floor, was handed on with the floor round it (17 344 px, three quarters of them
@@ -670,6 +691,8 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     one = algorithm_one(labels, local, config)
     fine_all = fine.copy()
     fine[in_labels(fine, beyond_window(fine, window, usable.shape))] = 0
+    if floor_mm is not None:
+        fine[in_labels(fine, floor_labels(fine, local, floor_mm))] = 0
     used = algorithm_two(fine, local, cut, calibration, config, near)
     joined = in_labels(fine, used) if used else None
     if one is not None:

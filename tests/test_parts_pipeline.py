@@ -1283,18 +1283,11 @@ def test_of_doubtful_picks_a_free_one_explaining_most_of_its_segment_comes_befor
     assert min(mssd(picks[0].pose, pose, bracket.mesh.vertices, bracket.symmetry) for pose in free) < RIGHT_MSSD_MM
 
 
-@pytest.mark.xfail(reason="BUG: registration/segment.py algorithm_two() joins to the master a pocket of floor that the "
-                          "last bracket of a sequence, standing on its legs' edges by the bin's wall, walls in (its 2 mm "
-                          "walls eaten by the dilated edges): the segment is 90 % floor and refused, the bin not emptied "
-                          "(fresh bracket seq03-0007 of seeds 2300000, read after its report). Taking no label of the floor "
-                          "(mean height within floor_clearance_mm of the floor) picks it 0.50 mm off at 0.975, and on "
-                          "development seq03-0000 of 2100000 gave a cleaner segment whose poses' explanations let a "
-                          "bracket 3 % covered come first (Locator.rank: of doubtful picks, one that explains its segment "
-                          "first), no pick -> confidently wrong: not landed until the rank tells them apart, 2026-12-24. "
-                          "Retried on the rank of 3d23ac3 (2026-12-25): seq03-0000 of 2100000 right (0.08 mm), every first "
-                          "pick of 2400000 and 2500000 alike, but development channel rim-0005 of 2200000 right -> 1.10 mm "
-                          "off (another channel found first, not doubtful): not landed")
 def test_the_last_bracket_standing_on_its_edges_round_a_pocket_of_floor_is_picked(bracket_default_database):
+    # the last bracket of a sequence, standing on its legs' edges by the bin's wall, walls a pocket of floor in (its
+    # 2 mm walls eaten by the dilated edges): algorithm 2 took the floor for its master, a segment 90 % floor that no
+    # pose explained, and the bin was not emptied (fresh bracket seq03-0007 of seeds 2300000, and again fresh
+    # seq00-0007 of 2800000). Algorithm 2 takes no label of the floor now (`segment.floor_labels`)
     bracket = zoo_part("bracket")
     scene = benchmark_sequence_scene(bracket, 2304000 + 3, 7)
     free = [r for r in scene.truth["instances"] if r["pickable"]]

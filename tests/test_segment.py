@@ -11,7 +11,7 @@ from skimage import measure, morphology
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
 from registration.segment import (Regions, SegmentConfig, algorithm_one, algorithm_two, beyond_window, bridge,
-                                  crop_window, cut_below, depth_edges, label_regions, oversized_tops,
+                                  crop_window, cut_below, depth_edges, floor_labels, label_regions, oversized_tops,
                                   reclaim_edges, segment_topmost, split_at_necks, surface_peak)
 from scanner.calibration import Calibration
 from scanner.compiled import in_labels
@@ -438,6 +438,21 @@ def test_beyond_window_names_the_labels_that_run_past_an_inner_side():
     at_corner = (slice(0, 10), slice(88, 100))
     assert beyond_window(labels, at_corner, (100, 100)).tolist() == [4]
     assert beyond_window(labels, (slice(0, 10), slice(0, 12)), (10, 12)).tolist() == []
+
+
+def test_floor_labels_name_the_labels_whose_mean_height_is_below_the_floors_top():
+    labels = np.zeros((10, 10), int)
+    heights = np.full((10, 10), np.nan)
+    labels[0:3, 0:3], heights[0:3, 0:3] = 1, 10.2     # floor, within its clearance
+    labels[5:8, 0:3], heights[5:8, 0:3] = 2, 10.2     # the same, with a pixel of a part's edge in it:
+    heights[5, 0] = 12.0                              # mean 10.4, still floor
+    labels[0:3, 5:8], heights[0:3, 5:8] = 3, 12.0     # a part lying flat, above the clearance
+    labels[5:8, 5:8], heights[5:8, 5:8] = 4, 10.2     # floor, but for a missing pixel (it counts for nothing)
+    heights[6, 6] = np.nan
+    labels[9, 9] = 0
+    assert floor_labels(labels, heights, 10.5).tolist() == [1, 2, 4]
+    assert floor_labels(labels, heights, 10.1).tolist() == []
+    assert floor_labels(np.zeros((4, 4), int), np.zeros((4, 4)), 10.5).tolist() == []
 
 
 # -- reclaim_edges ------------------------------------------------------------------------------------------------
