@@ -68,7 +68,8 @@ class VerifyConfig:
         ...this far out from the footprint: closer in, an outline a pixel or two off
         (the bolt's head turned a few degrees) would look carried on.
     max_continued : float
-        Most fraction of the measured ring that may carry on at the model's height...
+        Most fraction of the measured ring that may carry on at the model's height (of
+        the whole ring, measured or not, for a pose agreed with at `sure_confidence`)...
     min_ring_measured : float
         ...once at least this fraction of the ring is measured (around a standing part
         the scanner sees little but shadow, and a few pixels say nothing).
@@ -142,6 +143,8 @@ class Verdict:
         Outline pixels (those `edge_px` leaves unjudged) where a higher surface beside the
         part reaches over it in the scan (`overhung_outline`), over all judged pixels: it
         may lie on the part's edge.
+    ring_measured : float
+        The share of the ring round the footprint the scan measures (`measured_ring_share`).
     """
 
     confidence: float
@@ -157,6 +160,7 @@ class Verdict:
     sunk_mm: float = 0.0
     agree: np.ndarray | None = None
     overhung: float = 0.0
+    ring_measured: float = 1.0
 
 
 class PosedModel:
@@ -268,15 +272,20 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
         shadowed = int((judged & ~scanned & (by_others | beside)).sum())
     n = max(agree + above + below + unexplained, 1)
     continued = outline_continued(scan, model_local, footprint, config, edge)
+    ring_measured = measured_ring_share(scan, footprint, config)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
     confidence, covered = agree / n, above / n
     sunk = max(0.0, floor_mm - model.lowest_mm(pose)) if floor_mm is not None else 0.0
+    # a ring mostly missing is the shadow and dropouts of an edge: for a pose the scan agrees with surely, the share
+    # carried on is of the whole ring, measured or not (`measured_ring_share`)
+    carried_on = continued > config.max_continued and not (
+        confidence >= config.sure_confidence and continued * ring_measured <= config.max_continued)
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
-                and measured_fraction >= config.min_measured and continued <= config.max_continued
+                and measured_fraction >= config.min_measured and not carried_on
                 and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
     judged_px = max(int(judged.sum()), 1)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint_all,
-                   model_heights, accepted, shadowed / judged_px, sunk, agreeing, overhung / judged_px)
+                   model_heights, accepted, shadowed / judged_px, sunk, agreeing, overhung / judged_px, ring_measured)
 
 
 @dataclass(frozen=True)
@@ -411,6 +420,34 @@ def overhung_outline(heights: np.ndarray, model_heights: np.ndarray, footprint: 
     return rim
 
 
+def outline_ring(footprint: np.ndarray, config: VerifyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels `outline_continued` examines (the footprint grown by `ring_gap_px` and `ring_px`), and its ring
+    (those beyond the gap)."""
+    inside = compiled.dilate(footprint, config.ring_gap_px)
+    examined = compiled.dilate(inside, config.ring_px)
+    return examined, examined & ~inside
+
+
+def measured_ring_share(heights: np.ndarray, footprint: np.ndarray, config: VerifyConfig) -> float:
+    """Fraction of the ring round the footprint (`outline_ring`) the scan measures.
+
+    `outline_continued` counts over the measured ring alone. Where most of it is missing,
+    in the shadow a part's edge casts and the dropouts of its steep faces, a neighbour
+    that meets the part at its edge height along one side is most of what is measured:
+    a free bracket posed right at 0.98, a quarter of its ring measured and 31 % of that
+    on a neighbour's top (8 % of the ring), was refused, and a bracket something lay on was picked
+    (development bracket crowded-0001 of seeds 2600000: confidently wrong); and a free
+    plate at 0.997 (development plate crowded-0003 of seeds 700000). A pose the scan
+    agrees with surely (`VerifyConfig.sure_confidence`) is judged on the carried-on share
+    of its whole ring: a flat template laid on the floor or on a rim, the ring's first
+    concern, has its ring measured all round.
+    """
+    if not footprint.any():
+        return 1.0
+    around = outline_ring(footprint, config)[1]
+    return float((around & np.isfinite(heights)).sum()) / max(int(around.sum()), 1)
+
+
 def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint: np.ndarray,
                       config: VerifyConfig, edge: np.ndarray | None = None) -> float:
     """Fraction of the measured ring around the footprint where the scan carries on at the model's edge height
@@ -424,9 +461,7 @@ def outline_continued(heights: np.ndarray, model_heights: np.ndarray, footprint:
     """
     if not footprint.any():
         return 0.0
-    inside = compiled.dilate(footprint, config.ring_gap_px)
-    examined = compiled.dilate(inside, config.ring_px)
-    around = examined & ~inside
+    examined, around = outline_ring(footprint, config)
     ring = around & np.isfinite(heights)
     if ring.sum() < config.min_ring_measured * max(int(around.sum()), 1):
         return 0.0

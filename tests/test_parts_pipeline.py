@@ -783,15 +783,13 @@ def test_a_plate_a_neighbour_leans_on_by_its_outline_is_doubtful_though_the_scan
     assert all(verdict.accepted and verdict.overhung == 0.0 and not locator.doubtful(e) for verdict, e in free)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: verify.outline_continued takes a neighbour's surface that meets one "
-                   "side of a part at its edge height for the outline carrying on (0.30 of the ring, over "
-                   "max_continued 0.25), and refuses the free plate's right pose; the plate turnovers it refuses at "
-                   "0.26-0.44 are not told from it by the ring against the model's plane carried on, by the ring "
-                   "reached across the gap, or by the outer ring and the holes' rings apart (development seeds "
-                   "600000, 2026-12-21)")
 def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_accepted():
     # the topmost plate of a crowded bin, nothing on it, right to 0.1 mm at 0.997, refused: the one accepted after it
-    # was a plate 2.75 % covered (plate crowded-0003 of seeds 700000, simulated here as the benchmark does)
+    # was a plate 2.75 % covered (plate crowded-0003 of seeds 700000, simulated here as the benchmark does). Its
+    # neighbour meets it at its edge height along one side, 0.30 of the measured ring; judged so, it was refused
+    # (an expected failure from 2026-12-21: the ring carried on against the model's plane, reached across the gap,
+    # or the outer ring and the holes' rings apart, did not tell it from the plate's turnovers, refused at
+    # 0.26-0.44). Sure as it is, it is judged on its whole ring now (`verify.measured_ring_share`)
     plate = zoo_part("plate")
     scene = benchmark_scene(plate, "crowded", 712003)
     free = scene.truth["instances"][13]
@@ -799,6 +797,22 @@ def test_a_free_plate_a_neighbour_meets_at_its_edge_height_along_one_side_is_acc
     locator = coarse_locator(plate, 60.0)
     verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
     assert verdict.confidence > 0.99 and verdict.covered == 0.0
+    assert verdict.accepted
+
+
+def test_a_free_bracket_a_neighbour_meets_at_its_edge_height_where_its_ring_is_in_shadow_is_accepted():
+    # bracket crowded-0001 of seeds 2600000 (development), simulated as the benchmark does: the free bracket, posed
+    # right at 0.98, was refused, a quarter of its ring measured and 31 % of that on a neighbour's top at its edge
+    # height; a bracket something lay on was picked (confidently wrong)
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 2602001)
+    free = scene.truth["instances"][13]
+    assert free["pickable"] and [r["id"] for r in scene.truth["instances"] if r["pickable"]] == [13]
+    locator = coarse_locator(bracket, 60.0)
+    config = locator.config.verify
+    verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
+    assert verdict.confidence >= config.sure_confidence and verdict.covered == 0.0
+    assert verdict.continued > config.max_continued and verdict.ring_measured < 0.5
     assert verdict.accepted
 
 

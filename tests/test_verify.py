@@ -8,8 +8,10 @@ from scipy.spatial.transform import Rotation
 
 from database.build import DatabaseConfig, build_database
 from registration.locate import LocateConfig
-from registration.verify import PosedModel, beside_higher, expected_missing, outline_continued, verify_pose
+from registration.verify import (PosedModel, beside_higher, expected_missing, measured_ring_share, outline_continued,
+                                 verify_pose)
 from scanner.calibration import Calibration
+from scanner.compiled import dilate
 from scanner.ivc3d import IVC3DConfig
 from scanner.scene import SceneConfig, scan_pile
 from scanner.shadows import Camera
@@ -185,6 +187,22 @@ def test_outline_continued_is_zero_around_a_real_edge(config):
     sparse[15:25, 15:25] = 18.0
     sparse[0, 0] = 18.0
     assert outline_continued(sparse, model_heights, footprint, config) == 0.0
+
+
+def test_measured_ring_share_counts_the_ring_beyond_the_gap_the_scan_measures(config):
+    footprint = np.zeros((40, 40), bool)
+    footprint[15:25, 15:25] = True
+    heights = np.full((40, 40), 10.0)
+    assert measured_ring_share(heights, footprint, config) == 1.0
+    # the ring lies ring_gap_px beyond the outline, ring_px wide: missing data inside the gap does not count
+    gap = np.where(dilate(footprint, config.ring_gap_px), np.nan, heights)
+    assert measured_ring_share(gap, footprint, config) == 1.0
+    # the half of the ring right of the footprint's middle column in shadow
+    shadowed = heights.copy()
+    shadowed[:, 20:] = np.nan
+    assert measured_ring_share(shadowed, footprint, config) == pytest.approx(0.5, abs=0.05)
+    assert measured_ring_share(np.full((40, 40), np.nan), footprint, config) == 0.0
+    assert measured_ring_share(heights, np.zeros((40, 40), bool), config) == 1.0
 
 
 def test_verdict_needs_the_scan_to_show_the_footprint(bolt, model, config):
