@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     # 254d656 and f76c7cf (the day's sixth), 230000 on those of the reports at 906594d and ccd77df (the seventh),
     # 240000 on those of the reports at c128d85 and 541757a (the eighth), 250000 on those of the reports at 8f5ccc5
     # and c40cc05 (2026-12-25, the ninth), 260000 on those of the reports at b17487c and after it (the tenth), 270000
-    # on those of the reports at d8888bd and after it (the eleventh). The next fresh ones: 280000 on.
+    # on those of the reports at d8888bd and after it (the eleventh), 280000 on those of the reports at bb70c66 and
+    # after it (the twelfth). The next fresh ones: 290000 on.
     parser.add_argument("--seed", type=int, default=160000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")

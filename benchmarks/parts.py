@@ -61,11 +61,12 @@ RIM_MM = 12.0
 # misses read after; 2200000 at f76c7cf (against 254d656, the same session, --sequences 5), its misses not read;
 # 2300000 at 906594d and ccd77df (the day's seventh session), read after; 2400000 at c128d85 (2026-12-24, the
 # eighth), read after; 2500000 at 8f5ccc5 (2026-12-25, the ninth), read after; 2600000 at b17487c (2026-12-25,
-# the tenth), read after; 2700000 at d8888bd (2026-12-25, the eleventh), read after; 2800000 is the next report's).
+# the tenth), read after; 2700000 at d8888bd (2026-12-25, the eleventh), read after; 2800000 at bb70c66 (the
+# twelfth), read after; 2900000 is the next report's).
 # A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 2800000
+REPORT_SEED = 2900000
 
 
 @dataclass(frozen=True)
