@@ -598,14 +598,12 @@ def floor_labels(labels: np.ndarray, heights: np.ndarray, floor_mm: float) -> np
     (development bracket seq03-0007 of seeds 2300000, fresh seq00-0007 of 2800000: the last
     bracket of a sequence, no pick).
     """
-    present = np.unique(labels[labels > 0])
-    if present.size == 0:
-        return present
     measured = np.isfinite(heights)
-    sums = ndimage.sum_labels(np.where(measured, heights, 0.0), labels, present)
-    counts = ndimage.sum_labels(measured, labels, present)
-    with np.errstate(invalid="ignore", divide="ignore"):   # (a label is of measured pixels only)
-        return present[sums / counts < floor_mm]
+    sums = np.bincount(labels.ravel(), weights=np.where(measured, heights, 0.0).ravel())
+    counts = np.bincount(labels.ravel(), weights=measured.ravel())
+    with np.errstate(invalid="ignore", divide="ignore"):   # (a label absent, or of missing pixels only: NaN)
+        low = np.flatnonzero(sums / counts < floor_mm)
+    return low[low > 0]
 
 
 # How far `reclaim_edges` grows a mask back over its outline: the pixel an edge is, and the one its dilation takes.

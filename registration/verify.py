@@ -143,8 +143,6 @@ class Verdict:
         Outline pixels (those `edge_px` leaves unjudged) where a higher surface beside the
         part reaches over it in the scan (`overhung_outline`), over all judged pixels: it
         may lie on the part's edge.
-    ring_measured : float
-        The share of the ring round the footprint the scan measures (`measured_ring_share`).
     """
 
     confidence: float
@@ -160,7 +158,6 @@ class Verdict:
     sunk_mm: float = 0.0
     agree: np.ndarray | None = None
     overhung: float = 0.0
-    ring_measured: float = 1.0
 
 
 class PosedModel:
@@ -272,20 +269,20 @@ def verify_pose(heights: np.ndarray, model: PosedModel, pose: np.ndarray, calibr
         shadowed = int((judged & ~scanned & (by_others | beside)).sum())
     n = max(agree + above + below + unexplained, 1)
     continued = outline_continued(scan, model_local, footprint, config, edge)
-    ring_measured = measured_ring_share(scan, footprint, config)
     measured_fraction = float(measured.sum()) / max(int(judged.sum()), 1)
     confidence, covered = agree / n, above / n
     sunk = max(0.0, floor_mm - model.lowest_mm(pose)) if floor_mm is not None else 0.0
     # a ring mostly missing is the shadow and dropouts of an edge: for a pose the scan agrees with surely, the share
     # carried on is of the whole ring, measured or not (`measured_ring_share`)
     carried_on = continued > config.max_continued and not (
-        confidence >= config.sure_confidence and continued * ring_measured <= config.max_continued)
+        confidence >= config.sure_confidence
+        and continued * measured_ring_share(scan, footprint, config) <= config.max_continued)
     accepted = (confidence >= config.min_confidence and covered <= config.max_covered
                 and measured_fraction >= config.min_measured and not carried_on
                 and below / n <= config.max_violated and sunk <= config.floor_tolerance_mm)
     judged_px = max(int(judged.sum()), 1)
     return Verdict(confidence, covered, below / n, unexplained / n, continued, measured_fraction, footprint_all,
-                   model_heights, accepted, shadowed / judged_px, sunk, agreeing, overhung / judged_px, ring_measured)
+                   model_heights, accepted, shadowed / judged_px, sunk, agreeing, overhung / judged_px)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from registration.match import match_pick
 from registration.metrics import mssd, rotation_error_deg
 from registration.pose import PoseEstimate
 from registration.segment import segment_topmost
-from registration.verify import PosedModel, VerifyConfig, verify_pose
+from registration.verify import PosedModel, VerifyConfig, measured_ring_share, verify_pose
 from scanner.calibration import Calibration
 from scanner.ivc3d import IVC3DConfig
 from scanner.pile import Bin
@@ -810,9 +810,11 @@ def test_a_free_bracket_a_neighbour_meets_at_its_edge_height_where_its_ring_is_i
     assert free["pickable"] and [r["id"] for r in scene.truth["instances"] if r["pickable"]] == [13]
     locator = coarse_locator(bracket, 60.0)
     config = locator.config.verify
-    verdict = locator.verdict(locator.prepare(scene.scan), np.asarray(free["pose"]))
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, np.asarray(free["pose"]))
     assert verdict.confidence >= config.sure_confidence and verdict.covered == 0.0
-    assert verdict.continued > config.max_continued and verdict.ring_measured < 0.5
+    assert verdict.continued > config.max_continued
+    assert measured_ring_share(state.heights, verdict.footprint, config) < 0.5
     assert verdict.accepted
 
 
