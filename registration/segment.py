@@ -659,12 +659,12 @@ def segment_topmost(heights: np.ndarray, calibration: Calibration, config: Segme
     floor_mm : float, optional
         What lies lower is the floor (its height and a clearance): algorithm 2 takes no label
         of it (`floor_labels`), and where neither algorithm makes a part of the top, what lies
-        at the peak is handed on without it. A part
-        whose face slopes down to the floor without a jump is of one surface with it: the
-        last bracket of a sequence, lying by the bin's wall, its leg running down to the
-        floor, was handed on with the floor round it (17 344 px, three quarters of them
-        within the floor's clearance), matched by no template and refused; nothing else was
-        left (development bracket seq04-0007 of seeds 2700000: no pick).
+        at the peak is handed on without it. A part whose face slopes down to the floor
+        without a jump is of one surface with it: the last bracket of a sequence, lying by
+        the bin's wall, its leg running down to the floor, was handed on with the floor round
+        it (17 344 px, three quarters of them within the floor's clearance), matched by no
+        template and refused; nothing else was left (development bracket seq04-0007 of
+        seeds 2700000: no pick).
 
     Returns
     -------
