@@ -156,6 +156,7 @@ class LocateConfig:
         comes after an ambiguous one (`Locator.rank`): of the 1 303 picks of 880 development
         scans (bracket, channel, plate of seeds 2200000-2500000) 12 of the 41 seen so over
         2.5 % were right, 14 of the 22 from 2.0 to 2.5 %, and 70 of the 182 ambiguous (38 %).
+        An ambiguous pick seen so is no pick at all (`Locator.covered_and_ambiguous`).
     shadow_weight : float
         Of two doubtful picks, the one less covered (and overhung) comes first, a shadowed pixel counting
         for this much of a covered one (`Locator.rank`): a free bolt 4.5 % shadowed by the
@@ -926,12 +927,27 @@ class Locator:
 
     def refused(self, pick: PoseEstimate) -> bool:
         """Whether a pose accepted by the depth check is still no pick: doubtful and explaining little of its segment
-        (`explains_little`), or agreed with too little for what it leaves unexplained (`too_unsure`).
+        (`explains_little`), agreed with too little for what it leaves unexplained (`too_unsure`), or ambiguous
+        where the scan shows something on it (`covered_and_ambiguous`).
 
         Refused where it is accepted, not after the candidates, the search goes on for a pick:
         refused at the end, a pose that was not doubtful had ended the search (`max_picks`),
         and the scan was left with no pick where a later candidate held a free part."""
-        return self.explains_little(pick) or self.too_unsure(pick)
+        return self.explains_little(pick) or self.too_unsure(pick) or self.covered_and_ambiguous(pick)
+
+    def covered_and_ambiguous(self, pick: PoseEstimate) -> bool:
+        """Whether the pick is `ambiguous` and seen covered and overhung together over more than
+        `LocateConfig.max_ranked_cover`.
+
+        Either alone is common in a right pick, both together are not: a bracket's flat leg,
+        its other leg hidden below, was posed with that leg turned down along another edge
+        (36 mm off, agreed with at 0.97), the pose seen covered 2.9 % and overhung 3.4 %
+        (fresh bracket crowded-0003 of seeds 2900000, confidently wrong). Of the ranked picks
+        of every part in development scans (seeds 2400000-2800000), the five ambiguous ones
+        seen so over 2.5 % were all wrong, the 93 ambiguous right ones seen so over 2.3 % at
+        most; the four ambiguous first picks were right and seen so over none.
+        """
+        return pick.ambiguous and pick.covered + pick.overhung > self.config.max_ranked_cover
 
     def explains_little(self, pick: PoseEstimate) -> bool:
         """Whether the pick is doubtful and its `explanation_score` below `min_doubtful_explanation`: the scan may

@@ -818,6 +818,30 @@ def test_a_free_bracket_a_neighbour_meets_at_its_edge_height_where_its_ring_is_i
     assert verdict.accepted
 
 
+def test_an_ambiguous_pick_the_scan_shows_something_on_is_no_pick():
+    # a bracket's flat leg, its other leg hidden below: posed with that leg turned down along another edge, 26 mm
+    # off the bracket it lies on, agreed with at 0.97, ambiguous (its turnover fits as well) and seen covered 2.9 %
+    # and overhung 3.4 %; it was the scan's only pick (fresh bracket crowded-0003 of seeds 2900000, confidently
+    # wrong)
+    bracket = zoo_part("bracket")
+    scene = benchmark_scene(bracket, "crowded", 2902003)
+    wrong = np.array([[-0.02289, -0.00392, 0.99973, 68.53997], [0.39019, 0.92065, 0.01254, 51.92488],
+                      [-0.92045, 0.39037, -0.01954, 33.95751], [0.0, 0.0, 0.0, 1.0]])
+    assert min(mssd(wrong, np.asarray(r["pose"]), bracket.mesh.vertices, bracket.symmetry)
+               for r in scene.truth["instances"]) > 20.0
+    locator = coarse_locator(bracket, 60.0)
+    state = locator.prepare(scene.scan)
+    verdict = locator.verdict(state, wrong)
+    assert verdict.accepted and verdict.confidence >= locator.config.verify.sure_confidence
+    segment = verdict.agree
+    picked = locator.turn_over(state, PoseEstimate(wrong, wrong, 1.0, 1.0, 0.0, verdict.confidence, 0,
+                                                   verdict.covered, overhung=verdict.overhung),
+                               segment, explanation_score(verdict, segment))
+    assert picked.ambiguous and picked.covered + picked.overhung > locator.config.max_ranked_cover
+    assert not locator.explains_little(picked) and not locator.too_unsure(picked)
+    assert locator.refused(picked)
+
+
 @pytest.mark.xfail(strict=True, reason="BUG: registration/segment.py algorithm_two() joins to a master label (a "
                    "bracket's standing leg, 116 px) the legs of its neighbours within join_distance, into a grouping "
                    "larger than any view of the part (4 422 px, max_area_px 2 517); refused, all of it is set aside, "
