@@ -223,8 +223,10 @@ class LocateConfig:
             rim=RimConfig.for_part(diameter, calibration),
             rough=RoughConfig(search_mm=diameter / 4, distinct_deg=2 * step, refine_count=16),
             refine=RefineConfig(correspondence_mm=(4 * pitch, 2 * pitch, pitch), iterations=20,
-                                # the rough pose is off by up to half a grid step and a few pixels
-                                max_shift_mm=8 * pitch, max_turn_deg=3 * step),
+                                # the rough pose is off by up to half a grid step and a few pixels, and a polygon's
+                                # turn about its axis by up to half its period (`polygon_turn_deg`)
+                                max_shift_mm=8 * pitch,
+                                max_turn_deg=max(3 * step, polygon_turn_deg(database.symmetry) / 2)),
             verify=VerifyConfig(agree_mm=pitch, differ_mm=4 * pitch),
             source_depth_mm=4 * pitch,
             # a part's top lies at least its thinnest extent above the floor; the floor's own top (its 101st highest
@@ -1245,6 +1247,18 @@ def skipped_turn_deg(sampled, mesh) -> float:
         return 0.0
     same_axis = abs(float(np.dot(sampled.axis, mesh.axis))) > 1 - 1e-6
     return 360.0 / mesh.order if same_axis and mesh.order > 1 else 360.0
+
+
+def polygon_turn_deg(symmetry) -> float:
+    """The period of the turns about an axis a part is n-fold symmetric about, n of 3 or more (0 if none).
+
+    NCC tells such a part's turns about that axis apart by its corners alone, and the rough
+    pose may be off about it by up to half the period: a hex nut lying flat, its rough pose
+    21 deg off about its axis, was turned back by ICP and the turn bounded at three sampling
+    steps (15 deg), which left it 6 deg off, 1.07 mm at a corner (fresh nut seq00-0004 of
+    seeds 2900000); bounded at half the period, 0.32 mm.
+    """
+    return 0.0 if symmetry.continuous or symmetry.order < 3 else 360.0 / symmetry.order
 
 
 def locate(scan: Scan, database: TemplateDatabase, config: LocateConfig | None = None) -> list[PoseEstimate]:

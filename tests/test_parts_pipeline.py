@@ -818,6 +818,37 @@ def test_a_free_bracket_a_neighbour_meets_at_its_edge_height_where_its_ring_is_i
     assert verdict.accepted
 
 
+def test_icp_may_turn_a_nut_about_its_axis_by_half_the_period_of_its_hexagon():
+    # a nut lying flat, its rough pose 21 deg off about its axis (NCC tells a hexagon's turns apart by its corners
+    # alone): ICP turned it back, and its turn bounded at three sampling steps (15 deg at build-db's 5) left it
+    # 6 deg off, 1.07 mm at a corner (fresh nut seq00-0004 of seeds 2900000); bounded at half the hexagon's
+    # 60 deg, it is right
+    import copy
+
+    from registration.locate import polygon_turn_deg
+
+    nut = zoo_part("nut")
+    assert polygon_turn_deg(nut.symmetry) == 60.0
+    assert polygon_turn_deg(zoo_part("channel").symmetry) == 0.0 and polygon_turn_deg(zoo_part("bolt").symmetry) == 0.0
+    scene = benchmark_sequence_scene(nut, 2934000, 4)
+    truth = np.asarray(scene.truth["instances"][2]["pose"])
+    rough = np.array([[0.93969, -0.34183, 0.01174, 65.2702], [0.34203, 0.9392, -0.0302, 67.50171],
+                      [-0.0007, 0.03239, 0.99948, 14.17691], [0.0, 0.0, 0.0, 1.0]])
+    database = coarse_locator(nut, 60.0).database
+    at_5deg = copy.copy(database)      # build-db's step for the nut: the bounds ICP gets from it
+    at_5deg.header = dict(database.header, sampling=dict(database.header["sampling"], step_deg=5.0))
+    refine = LocateConfig.for_database(at_5deg).refine
+    assert refine.max_turn_deg == 30.0
+    errors = []
+    for max_turn_deg in (15.0, refine.max_turn_deg):
+        locator = Locator(database, replace(LocateConfig.for_database(database),
+                                            refine=replace(refine, max_turn_deg=max_turn_deg)))
+        state = locator.prepare(scene.scan)
+        refined = locator.refine(state, locator.source_points(state, rough), rough)
+        errors.append(mssd(refined.pose, truth, locator.check_points, database.mesh_symmetry))
+    assert errors[0] > RIGHT_MSSD_MM and errors[1] < 0.5
+
+
 def test_an_ambiguous_pick_the_scan_shows_something_on_is_no_pick():
     # a bracket's flat leg, its other leg hidden below: posed with that leg turned down along another edge, 26 mm
     # off the bracket it lies on, agreed with at 0.97, ambiguous (its turnover fits as well) and seen covered 2.9 %
