@@ -942,12 +942,13 @@ class Locator:
         `LocateConfig.max_ranked_cover`.
 
         Either alone is common in a right pick, both together are not: a bracket's flat leg,
-        its other leg hidden below, was posed with that leg turned down along another edge
-        (36 mm off, agreed with at 0.97), the pose seen covered 2.9 % and overhung 3.4 %
-        (fresh bracket crowded-0003 of seeds 2900000, confidently wrong). Of the ranked picks
-        of every part in development scans (seeds 2400000-2800000), the five ambiguous ones
-        seen so over 2.5 % were all wrong, the 93 ambiguous right ones seen so over 2.3 % at
-        most; the four ambiguous first picks were right and seen so over none.
+        its other leg hidden below, was posed with that leg turned down along another edge,
+        26 mm off the bracket it lay on, agreed with at 0.97, seen covered 2.9 % and
+        overhung 3.4 % (fresh bracket crowded-0003 of seeds 2900000, confidently wrong). Of
+        the ranked picks of every part in development scans (seeds 2400000-2800000), the
+        five ambiguous ones seen so over 2.5 % were all wrong, the 93 ambiguous right ones
+        seen so over 2.3 % at most; the four ambiguous first picks were right and seen so
+        over none.
         """
         return pick.ambiguous and pick.covered + pick.overhung > self.config.max_ranked_cover
 
