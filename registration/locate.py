@@ -919,8 +919,13 @@ class Locator:
             return False, False, False, False, 0.0
         seen = pick.covered + pick.overhung
         unexplained = self.explains_less_than(pick, self.config.min_ranked_explanation)
-        return (True, seen > self.config.max_ranked_cover, pick.ambiguous, unexplained,
+        return (True, self.seen_covered_much(pick), pick.ambiguous, unexplained,
                 seen + self.config.shadow_weight * pick.shadowed)
+
+    def seen_covered_much(self, pick: PoseEstimate) -> bool:
+        """Whether the scan shows the pick covered and overhung together over more than
+        `LocateConfig.max_ranked_cover` (`rank`, `covered_and_ambiguous`)."""
+        return pick.covered + pick.overhung > self.config.max_ranked_cover
 
     def explains_less_than(self, pick: PoseEstimate, share: float) -> bool:
         """Whether the pick's `explanation_score` is below `share` (a part sampled as round always explains its
@@ -939,7 +944,7 @@ class Locator:
 
     def covered_and_ambiguous(self, pick: PoseEstimate) -> bool:
         """Whether the pick is `ambiguous` and seen covered and overhung together over more than
-        `LocateConfig.max_ranked_cover`.
+        `LocateConfig.max_ranked_cover` (`seen_covered_much`).
 
         Either alone is common in a right pick, both together are not: a bracket's flat leg,
         its other leg hidden below, was posed with that leg turned down along another edge,
@@ -950,7 +955,7 @@ class Locator:
         seen so over 2.3 % at most; the four ambiguous first picks were right and seen so
         over none.
         """
-        return pick.ambiguous and pick.covered + pick.overhung > self.config.max_ranked_cover
+        return pick.ambiguous and self.seen_covered_much(pick)
 
     def explains_little(self, pick: PoseEstimate) -> bool:
         """Whether the pick is doubtful and its `explanation_score` below `min_doubtful_explanation`: the scan may
