@@ -125,8 +125,8 @@ def main(argv=None) -> int:
     # 240000 on those of the reports at c128d85 and 541757a (the eighth), 250000 on those of the reports at 8f5ccc5
     # and c40cc05 (2026-12-25, the ninth), 260000 on those of the reports at b17487c and after it (the tenth), 270000
     # on those of the reports at d8888bd and after it (the eleventh), 280000 on those of the reports at bb70c66 and
-    # after it (the twelfth), 290000 on those of the reports at aa4a3cf and after it (the thirteenth). The next fresh
-    # ones: 300000 on.
+    # after it (the twelfth), 290000 on those of the reports at aa4a3cf and after it (the thirteenth), 300000 on those
+    # of the reports at 2a6021c and after it (the fourteenth). The next fresh ones: 310000 on.
     parser.add_argument("--seed", type=int, default=160000)
     parser.add_argument("--sets", default=",".join(SCENE_SETS), help="comma-separated scene sets")
     parser.add_argument("--step", type=float, default=5.0, help="database step in degrees")

@@ -62,11 +62,12 @@ RIM_MM = 12.0
 # 2300000 at 906594d and ccd77df (the day's seventh session), read after; 2400000 at c128d85 (2026-12-24, the
 # eighth), read after; 2500000 at 8f5ccc5 (2026-12-25, the ninth), read after; 2600000 at b17487c (2026-12-25,
 # the tenth), read after; 2700000 at d8888bd (2026-12-25, the eleventh), read after; 2800000 at bb70c66 (the
-# twelfth), read after; 2900000 at aa4a3cf (the thirteenth), read after; 3000000 is the next report's).
+# twelfth), read after; 2900000 at aa4a3cf (the thirteenth), read after; 3000000 at 2a6021c (the fourteenth), read
+# after; 3100000 is the next report's).
 # A report's part seeds run from
 # its seed to seed + 74000 (`part_seed`): the next report's seed lies beyond them. The scenes of a seed are the same
 # only with the library versions constraints.txt pins: the reports before 500000 were made with an older MuJoCo.
-REPORT_SEED = 3000000
+REPORT_SEED = 3100000
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,16 @@ class LocateConfig:
         development speed scans (bracket, plate, channel) that agreed less, none was taken
         after refining; the five taken agreed 0.74-1.0 slid, and refining again is most of a
         slide's cost.
+    climb_min_violated : float
+        An accepted pose not sure that the scan sees through over more than this share of its
+        judged pixels is moved along the directions ICP observed least to where the depth check
+        agrees with it most (`Locator.climbed`): a pose left off along a free direction shows it
+        as a strip seen through at one end (2-3 % on the case that asked for it, left 2 mm off;
+        the right poses a search without this bound moved by noise, on development channels,
+        were seen through over 1.1 % at most).
+    climb_min_gain : float
+        ...and moved only where the scan agrees with it more by this (ten pixels of a footprint
+        of 2 000).
     explanation_tie : float
         Refined poses of one grouping whose `explanation_score` lies within this of the
         highest explain it alike: of those, the one the scan agrees with most wins
@@ -186,6 +196,8 @@ class LocateConfig:
     retry_refine_count: int = 64
     piece_top_k: int = 12
     slide_min_confidence: float = 0.5
+    climb_min_violated: float = 0.015
+    climb_min_gain: float = 0.005
     explanation_tie: float = 0.01
     max_picks: int = 1
     min_doubtful_explanation: float = 0.25
@@ -703,7 +715,9 @@ class Locator:
         the hypotheses; given `explaining_more_than`, only one whose score is higher (the
         search for a pose that explains more than one found already, which a pose sure but
         explaining no more would end short of it). A pose not sure is slid where ICP left it
-        free (`slid`), and the slid pose taken where the scan accepts it and agrees with it more.
+        free (`slid`), and the slid pose taken where the scan accepts it and agrees with it more; one accepted but
+        seen through is moved along those directions to where the scan agrees with it most, accepted there or not
+        (`climbed`).
         Returns the best estimate, whether it is accepted, and its score; the templates
         refined are added to `tried`, if given.
         """
@@ -723,6 +737,10 @@ class Locator:
                 slid_verdict = self.verdict(state, slid.pose)
                 if self.slid_better(slid_verdict, verdict):
                     refined, verdict = slid, slid_verdict
+            if self.may_climb(verdict):
+                climbed = self.climbed(state, refined, verdict)
+                if climbed is not None:
+                    refined, verdict = climbed
             estimate = PoseEstimate(refined.pose, hypothesis.pose, hypothesis.score, refined.fitness,
                                     refined.rmse_mm, verdict.confidence, hypothesis.template, verdict.covered,
                                     candidate.algorithm, refined.unobserved, verdict.shadowed, candidate.mask,
@@ -846,6 +864,64 @@ class Locator:
                                         self.model.heights(again.pose, state.calibration), state.calibration,
                                         self.config.refine.max_shift_mm, agree_mm, min_gain=0.0)
         return again
+
+    def may_climb(self, verdict) -> bool:
+        """Whether a refined pose's verdict asks for `climbed`: accepted, not sure, seen through over more than
+        `LocateConfig.climb_min_violated`, and of a part not sampled as round (its axis is slid along by `refine`)."""
+        return verdict.accepted and verdict.confidence < self.config.verify.sure_confidence \
+            and verdict.violated > self.config.climb_min_violated and not self.symmetry.continuous
+
+    def climbed(self, state: ScanState, refined: Refinement, verdict) -> tuple[Refinement, object] | None:
+        """The refined pose moved along the directions ICP observed least to where the depth check agrees with it
+        most and refined again from there, and the verdict on it, accepted or not; None where the move gains no more
+        than `LocateConfig.climb_min_gain`. `verdict` is the depth check's on `refined.pose`.
+
+        A compass search: from the pose, a step of a pixel pitch along each direction
+        (`shown_directions` of the unobserved ones, or the one observed least) both ways, and
+        with two directions along their diagonals too; the pose moves to the step the scan agrees
+        with most while that is more than where it stands, then so by half steps, as far in all as
+        the NCC search may have put it off (`RoughConfig.search_mm`). `slide_in_plane` counts the
+        footprint's agreeing pixels, which over a channel's length are flat within 1 %: a channel
+        open side up, one end under a neighbour's edge and the other beside missing data, was left
+        2.0 mm along its length off its cover by the rough pose, where ICP observes nothing,
+        accepted at 0.92 (2.2 % seen through at its far end) and picked (development channel
+        rim-0006 of seeds 3000000: confidently wrong). The depth check's agreement along the
+        length rises to the truth (0.95, 4 % covered: refused) and falls 0.007-0.015 a pixel
+        beyond it. A pose moved so is refused where the scan shows it covered there: where it lies
+        is where the scan agrees with it most, not where the scan accepts it. A web facing up
+        leaves two directions, and its agreement a ridge between them that a search along one and
+        then the other stops on (development channel seq04-0004 of seeds 2700000: 1.08 mm off
+        there, 0.31 mm by the diagonals). Moved, the pose is refined again (as `slid` does): the
+        move only translates it, and a channel turned a degree was moved from 1.24 to 0.93 mm off,
+        where the scan agreed with it at 1.00; refined there, 0.24 mm (development channel
+        pile-0000 of seeds 2500000).
+        """
+        directions = shown_directions(refined.weak if refined.unobserved else refined.least)
+        steps = list(directions.T)
+        if len(steps) == 2:
+            steps += [(steps[0] + steps[1]) / np.sqrt(2), (steps[0] - steps[1]) / np.sqrt(2)]
+        steps = [sign * step for step in steps for sign in (1.0, -1.0)]
+        pitch = max(state.calibration.x_pitch_mm, state.calibration.y_pitch_mm)
+        pose, best, travelled = refined.pose, verdict, 0.0
+        for length in (pitch, pitch / 2):
+            while steps and travelled < self.config.rough.search_mm:
+                trials = []
+                for step in steps:
+                    trial = pose.copy()
+                    trial[:3, 3] += length * step
+                    trials.append((trial, self.verdict(state, trial)))
+                trial, trial_verdict = max(trials, key=lambda t: t[1].confidence)
+                if trial_verdict.confidence <= best.confidence:
+                    break
+                pose, best = trial, trial_verdict
+                travelled += length
+        if best.confidence <= verdict.confidence + self.config.climb_min_gain:
+            return None
+        points = self.source_points(state, pose)
+        if len(points) < MIN_SOURCE_POINTS:
+            return replace(refined, pose=pose), best
+        again = self.refine(state, points, pose)
+        return again, self.verdict(state, again.pose)
 
     def slid_better(self, slid, verdict) -> bool:
         """Whether a slid pose's verdict (`slid`) is taken over the verdict on the pose it was slid from: accepted,

@@ -1389,3 +1389,38 @@ def test_a_pose_agreed_with_too_little_for_what_it_leaves_unexplained_is_no_pick
     assert any(search.estimate is not None and search.candidate > 0
                and min(mssd(search.estimate.pose, pose, bracket.mesh.vertices, bracket.symmetry)
                        for pose, free in parts if free) < RIGHT_MSSD_MM for search in result.searches)
+
+
+def test_a_covered_channel_left_along_its_length_off_its_cover_is_stepped_back_under_it_and_refused(
+        channel_locator_15deg):
+    # a channel open side up by the bin's rim, one end under a neighbour's edge and the other beside missing data:
+    # the rough pose lay 2.0 mm along its length off the cover, where ICP observes nothing, and the footprint's
+    # agreeing pixels along the length are flat within 1 % (slide_in_plane did not move it); accepted at 0.92, 2.2 %
+    # seen through at its far end, and picked (development channel rim-0006 of seeds 3000000: confidently wrong).
+    # The depth check's agreement along the length peaks at the truth (0.95), where it is 4 % covered
+    channel, locator = channel_locator_15deg
+    scene = benchmark_scene(channel, "rim", 3021006)
+    truth = np.asarray(scene.truth["instances"][7]["pose"])
+    start = truth.copy()
+    start[:3, 3] += 2.46 * truth[:3, 0]                                   # along its length, off the cover
+    refined, verdict, estimate, accepted = refined_and_slid(locator, scene.scan, truth, start)
+    assert verdict.accepted and mssd(refined.pose, truth, channel.mesh.vertices, channel.symmetry) > 2.0
+    assert not accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.3
+
+
+def test_a_channel_open_side_up_seen_through_at_an_end_is_moved_across_both_free_directions(channel_locator_15deg):
+    # a channel lying open side up, its web telling ICP nothing along the floor: refined 0.53 mm off (turned 0.6 deg
+    # about the vertical), accepted at 0.96, 2.2 % seen through (development channel seq04-0004 of seeds 2700000,
+    # simulated here as the benchmark does). The scan's agreement is a ridge across the two free directions: moved
+    # along one and then the other the pose stopped on it 1.08 mm off at 0.977; by the diagonals too, 0.31 mm
+    from benchmarks.parts import part_seed
+
+    channel, locator = channel_locator_15deg
+    scene = benchmark_sequence_scene(channel, part_seed(2700000, "channel", "sequence") + 4, 4)
+    truth = np.asarray(scene.truth["instances"][2]["pose"])
+    start = truth.copy()
+    start[:3, :3] = Rotation.from_euler("z", 179.395, degrees=True).as_matrix() @ truth[:3, :3]
+    start[:3, 3] += (0.083, -0.345, -0.001)                               # where ICP left it
+    refined, verdict, estimate, accepted = refined_and_slid(locator, scene.scan, truth, start)
+    assert refined.unobserved == 2 and verdict.violated > locator.config.climb_min_violated
+    assert accepted and mssd(estimate.pose, truth, channel.mesh.vertices, channel.symmetry) < 0.4
