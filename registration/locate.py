@@ -30,7 +30,7 @@ from .refine import (ModelSurface, RefineConfig, Refinement, align_outline, best
 from .rough import Hypothesis, RoughConfig, TemplateIndex, coarse_ranking, rough_poses
 from .rim import RimConfig, above_the_floor_inside, frame_in_layers, rim_exclusion
 from .segment import Candidate, SegmentConfig, oversized_tops, segment_topmost, wide_surfaces
-from .verify import PosedModel, VerifyConfig, compare_poses, edge_heights, verify_pose
+from .verify import PosedModel, Verdict, VerifyConfig, compare_poses, edge_heights, verify_pose
 
 
 # ICP needs a few correspondences more than the six degrees of freedom it solves for.
@@ -99,7 +99,7 @@ class LocateConfig:
         agrees with it most (`Locator.climbed`): a pose left off along a free direction shows it
         as a strip seen through at one end (2-3 % on the case that asked for it, left 2 mm off;
         the right poses a search without this bound moved by noise, on development channels,
-        were seen through over 1.1 % at most).
+        were seen through 1.1 % at most).
     climb_min_gain : float
         ...and moved only where the scan agrees with it more by this (ten pixels of a footprint
         of 2 000).
@@ -865,13 +865,13 @@ class Locator:
                                         self.config.refine.max_shift_mm, agree_mm, min_gain=0.0)
         return again
 
-    def may_climb(self, verdict) -> bool:
+    def may_climb(self, verdict: Verdict) -> bool:
         """Whether a refined pose's verdict asks for `climbed`: accepted, not sure, seen through over more than
         `LocateConfig.climb_min_violated`, and of a part not sampled as round (its axis is slid along by `refine`)."""
         return verdict.accepted and verdict.confidence < self.config.verify.sure_confidence \
             and verdict.violated > self.config.climb_min_violated and not self.symmetry.continuous
 
-    def climbed(self, state: ScanState, refined: Refinement, verdict) -> tuple[Refinement, object] | None:
+    def climbed(self, state: ScanState, refined: Refinement, verdict: Verdict) -> tuple[Refinement, Verdict] | None:
         """The refined pose moved along the directions ICP observed least to where the depth check agrees with it
         most and refined again from there, and the verdict on it, accepted or not; None where the move gains no more
         than `LocateConfig.climb_min_gain`. `verdict` is the depth check's on `refined.pose`.
