@@ -724,10 +724,9 @@ class Locator:
         judged = candidate.judged(candidate.mask if grouping is None else grouping)
         refined_poses = []
         for hypothesis in hypotheses:
-            points = self.source_points(state, hypothesis.pose)
-            if len(points) < MIN_SOURCE_POINTS:
+            refined = self.refined_from(state, hypothesis.pose)
+            if refined is None:
                 continue
-            refined = self.refine(state, points, hypothesis.pose)
             if tried is not None:
                 tried.add(hypothesis.template)
             verdict = self.verdict(state, refined.pose)
@@ -820,6 +819,14 @@ class Locator:
             refined.pose = aligned
         return refined
 
+    def refined_from(self, state: ScanState, pose: np.ndarray) -> Refinement | None:
+        """`refine` from `pose` with the scan points near it (`source_points`); None where there are fewer than
+        ICP needs (`MIN_SOURCE_POINTS`)."""
+        points = self.source_points(state, pose)
+        if len(points) < MIN_SOURCE_POINTS:
+            return None
+        return self.refine(state, points, pose)
+
     def slid(self, state: ScanState, refined: Refinement, verdict) -> Refinement | None:
         """A refined pose slid within the directions ICP could not observe, as far as the NCC search may have put
         it off (`RoughConfig.search_mm`), to where its footprint agrees with the scan most (`slide_in_plane`, on
@@ -855,10 +862,9 @@ class Locator:
                               reach, agree_mm, self.config.refine.slide_min_gain)
         if pose is refined.pose or self.verdict(state, pose).confidence < self.config.slide_min_confidence:
             return None
-        points = self.source_points(state, pose)
-        if len(points) < MIN_SOURCE_POINTS:
+        again = self.refined_from(state, pose)
+        if again is None:
             return None
-        again = self.refine(state, points, pose)
         if again.unobserved:
             again.pose = slide_in_plane(again.pose, again.weak, state.heights,
                                         self.model.heights(again.pose, state.calibration), state.calibration,
@@ -917,10 +923,9 @@ class Locator:
                 travelled += length
         if best.confidence <= verdict.confidence + self.config.climb_min_gain:
             return None
-        points = self.source_points(state, pose)
-        if len(points) < MIN_SOURCE_POINTS:
+        again = self.refined_from(state, pose)
+        if again is None:
             return replace(refined, pose=pose), best
-        again = self.refine(state, points, pose)
         return again, self.verdict(state, again.pose)
 
     def slid_better(self, slid, verdict) -> bool:
@@ -1262,10 +1267,9 @@ class Locator:
         pick, the plate upside down at 0.95, was kept (development plate pile-0001 of seeds
         400000).
         """
-        points = self.source_points(state, pose)
-        if len(points) < MIN_SOURCE_POINTS:
+        refined = self.refined_from(state, pose)
+        if refined is None:
             return None
-        refined = self.refine(state, points, pose)
         verdict = self.verdict(state, refined.pose)
         given = self.verdict(state, pose) if given is None else given
         if given.accepted and (not verdict.accepted or agreement(given) > agreement(verdict)):
